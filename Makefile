@@ -1,0 +1,35 @@
+# Two entry points, each complete on a fresh machine: `make demo` and `make test`.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup demo test lint bench docs clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+
+# torch first, pinned, so that the package's "torch>=2.1" is already satisfied and no other
+# (multi-GB CUDA) build is pulled; then the package with its extras, editable.
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e ".[dev,docs]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: setup
+	$(PY) examples/warp_demo.py
+
+test: setup
+	$(PY) -m pytest -q
+	$(VENV)/bin/mkdocs build --strict --quiet --site-dir $(VENV)/site
+
+lint: setup
+	$(VENV)/bin/ruff check selfsup_depth tests bench examples
+
+bench: setup
+	$(PY) bench/warp.py
+
+clean:
+	rm -rf $(VENV) site
