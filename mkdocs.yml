@@ -1,0 +1,42 @@
+site_name: selfsup_depth
+site_description: Reusable self-supervised monocular depth components for endoscopy.
+strict: true
+theme:
+  name: material
+  features: [navigation.sections, content.code.copy]
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.arithmatex:
+      generic: true
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            show_root_heading: true
+            show_source: false
+            members_order: source
+            merge_init_into_class: true
+            separate_signature: true
+            show_signature_annotations: true
+nav:
+  - Home: index.md
+  - Conventions: conventions.md
+  - Paper to code: paper_to_code.md
+  - API:
+      - Geometry: api/geometry.md
+      - Warping (Eq. 1): api/warp.md
+      - Metrics: api/metrics.md
+      - Segmentation (NMF): api/segmentation.md
+      - Augmentation: api/augment.md
+  - Benchmarks: benchmarks.md

@@ -1,0 +1,25 @@
+"""Shared fixtures: devices and dtypes to run on, and small camera set-ups."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+_DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(params=_DEVICES)
+def device(request) -> torch.device:
+    """Every available device: CPU always, CUDA when present."""
+    return torch.device(request.param)
+
+
+@pytest.fixture(params=[torch.float32, torch.float64], ids=["float32", "float64"])
+def dtype(request) -> torch.dtype:
+    return request.param
+
+
+def make_K(fx: float, fy: float, cx: float, cy: float, batch: int = 1, dtype=torch.float32) -> torch.Tensor:
+    """Pixel intrinsics `(batch, 3, 3)`."""
+    K = torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=dtype)
+    return K.expand(batch, 3, 3).contiguous()
