@@ -39,4 +39,5 @@ nav:
       - Metrics: api/metrics.md
       - Segmentation (NMF): api/segmentation.md
       - Augmentation: api/augment.md
+      - Losses: api/losses.md
   - Benchmarks: benchmarks.md

@@ -61,7 +61,7 @@ def check_shape(x: torch.Tensor, pattern: str, name: str, dims: dict[str, int] |
     if x.dim() != len(tokens):
         raise ValueError(f"{name}: expected shape {expected()}, got {tuple(x.shape)}")
     new: dict[str, int] = {}
-    for token, size in zip(tokens, x.shape):
+    for token, size in zip(tokens, x.shape, strict=True):
         if token.isdigit():
             if int(token) != size:
                 raise ValueError(f"{name}: expected shape {expected()}, got {tuple(x.shape)}")

@@ -21,7 +21,7 @@ from numbers import Real
 import numpy as np
 import torch
 
-from ._checks import check_floating, check_same_device, check_shape, check_tensor
+from ._checks import check_finite, check_floating, check_same_device, check_shape, check_tensor
 
 __all__ = [
     "DEPTH_METRIC_NAMES",
@@ -313,6 +313,23 @@ class DepthMetricsAccumulator:
         return list(self._rows)
 
 
+def _pose_pair(
+    gt: object, pred: object, pattern: str, gt_name: str, pred_name: str, min_n: int = 1, why: str = ""
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Float64 `gt`, `pred` of the same shape `pattern` ("N ..."), same device, finite, N >= min_n."""
+    gt_t, pred_t = _as_float64(gt, gt_name), _as_float64(pred, pred_name)
+    dims = check_shape(gt_t, pattern, gt_name)
+    check_shape(pred_t, pattern, pred_name, dims)
+    check_same_device([(gt_name, gt_t), (pred_name, pred_t)])
+    if dims["N"] < min_n:
+        raise ValueError(f"{gt_name}: expected N >= {min_n}{why}, got shape {tuple(gt_t.shape)}")
+    for name, tensor in ((gt_name, gt_t), (pred_name, pred_t)):
+        check_finite(tensor, name)
+        if pattern == "N 4 4":
+            _check_rigid(tensor, name)
+    return gt_t, pred_t
+
+
 def _check_rigid(poses: torch.Tensor, name: str) -> None:
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=poses.dtype, device=poses.device)
     if poses.numel() and not torch.allclose(poses[:, 3, :], bottom.expand(poses.shape[0], 4), atol=1e-6):
@@ -320,14 +337,12 @@ def _check_rigid(poses: torch.Tensor, name: str) -> None:
             f"{name}: expected homogeneous 4x4 transforms with last row (0, 0, 0, 1) (column-vector "
             "convention), got another last row"
         )
-    if not bool(torch.isfinite(poses).all()):
-        raise ValueError(f"{name}: expected finite values, got NaN or infinite entries")
 
 
 def _chain(T_rel: torch.Tensor) -> torch.Tensor:
     """`(S, M, 4, 4)` relative transforms -> `(S, M + 1, 4, 4)` poses in the first camera's frame."""
     poses = [torch.eye(4, dtype=T_rel.dtype, device=T_rel.device).expand(T_rel.shape[0], 4, 4)]
-    for k in range(T_rel.shape[1] - 1):
+    for k in range(T_rel.shape[1]):
         poses.append(poses[-1] @ T_rel[:, k])
     return torch.stack(poses, dim=1)
 
@@ -374,6 +389,7 @@ def chain_relative_poses(T_rel: ArrayLike) -> torch.Tensor:
     """
     T = _as_float64(T_rel, "T_rel")
     check_shape(T, "N 4 4", "T_rel")
+    check_finite(T, "T_rel")
     _check_rigid(T, "T_rel")
     return _chain(T[None])[0]
 
@@ -406,15 +422,7 @@ def ate(gt_xyz: ArrayLike, pred_xyz: ArrayLike) -> float:
         >>> ate(gt, torch.tensor([[0.0, 0, 0], [0, 1, 0], [0, 2, 0]]))  # orthogonal: s = 0, sqrt(5) / 3
         0.7453559924999299
     """
-    gt, pred = _as_float64(gt_xyz, "gt_xyz"), _as_float64(pred_xyz, "pred_xyz")
-    dims = check_shape(gt, "N 3", "gt_xyz")
-    check_shape(pred, "N 3", "pred_xyz", dims)
-    check_same_device([("gt_xyz", gt), ("pred_xyz", pred)])
-    if dims["N"] == 0:
-        raise ValueError("gt_xyz: expected at least one position, got shape (0, 3)")
-    for name, tensor in (("gt_xyz", gt), ("pred_xyz", pred)):
-        if not bool(torch.isfinite(tensor).all()):
-            raise ValueError(f"{name}: expected finite values, got NaN or infinite entries")
+    gt, pred = _pose_pair(gt_xyz, pred_xyz, "N 3", "gt_xyz", "pred_xyz")
     return float(_ate(gt[None], pred[None])[0])
 
 
@@ -442,15 +450,7 @@ def rotation_error(gt_R: ArrayLike, pred_R: ArrayLike) -> float:
         >>> round(rotation_error(torch.stack([torch.eye(3), rot_z]), torch.eye(3).expand(2, 3, 3)), 6)
         0.15
     """
-    gt, pred = _as_float64(gt_R, "gt_R"), _as_float64(pred_R, "pred_R")
-    dims = check_shape(gt, "N 3 3", "gt_R")
-    check_shape(pred, "N 3 3", "pred_R", dims)
-    check_same_device([("gt_R", gt), ("pred_R", pred)])
-    if dims["N"] == 0:
-        raise ValueError("gt_R: expected at least one rotation, got shape (0, 3, 3)")
-    for name, tensor in (("gt_R", gt), ("pred_R", pred)):
-        if not bool(torch.isfinite(tensor).all()):
-            raise ValueError(f"{name}: expected finite values, got NaN or infinite entries")
+    gt, pred = _pose_pair(gt_R, pred_R, "N 3 3", "gt_R", "pred_R")
     return float(_rotation_error(gt[None], pred[None])[0])
 
 
@@ -487,17 +487,9 @@ def snippet_pose_errors(gt_rel: ArrayLike, pred_rel: ArrayLike, snippet_length: 
     """
     if isinstance(snippet_length, bool) or not isinstance(snippet_length, int) or snippet_length < 2:
         raise ValueError(f"snippet_length: expected an integer >= 2, got {snippet_length!r}")
-    gt, pred = _as_float64(gt_rel, "gt_rel"), _as_float64(pred_rel, "pred_rel")
-    dims = check_shape(gt, "N 4 4", "gt_rel")
-    check_shape(pred, "N 4 4", "pred_rel", dims)
-    check_same_device([("gt_rel", gt), ("pred_rel", pred)])
-    _check_rigid(gt, "gt_rel")
-    _check_rigid(pred, "pred_rel")
     window = snippet_length - 1
-    if dims["N"] < window:
-        raise ValueError(
-            f"gt_rel: expected at least snippet_length - 1 = {window} relative poses, got {dims['N']}"
-        )
+    why = " (snippet_length - 1 relative poses)"
+    gt, pred = _pose_pair(gt_rel, pred_rel, "N 4 4", "gt_rel", "pred_rel", min_n=window, why=why)
     # (S, window, 4, 4) views of every full window.
     gt_poses = _chain(gt.unfold(0, window, 1).permute(0, 3, 1, 2))
     pred_poses = _chain(pred.unfold(0, window, 1).permute(0, 3, 1, 2))

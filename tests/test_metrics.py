@@ -362,6 +362,8 @@ def test_pose_bad_input():
         chain_relative_poses(torch.eye(4, dtype=torch.int64)[None])
     with pytest.raises(ValueError, match=r"pred_xyz: expected shape \(5, 3\)"):
         ate(np.zeros((5, 3)), np.zeros((4, 3)))
+    with pytest.raises(ValueError, match=r"gt_xyz: expected N >= 1, got shape \(0, 3\)"):
+        ate(np.zeros((0, 3)), np.zeros((0, 3)))
     with pytest.raises(ValueError, match="pred_xyz: expected finite"):
         ate(np.zeros((2, 3)), np.full((2, 3), np.nan))
     with pytest.raises(ValueError, match=r"pred_xyz: .*same device"):
@@ -370,7 +372,7 @@ def test_pose_bad_input():
         rotation_error(np.zeros((2, 3, 3)), np.zeros((2, 4, 4)))
     with pytest.raises(ValueError, match=r"pred_rel: expected shape \(4, 4, 4\)"):
         snippet_pose_errors(eye, eye[:3])
-    with pytest.raises(ValueError, match="gt_rel: expected at least snippet_length - 1 = 4"):
+    with pytest.raises(ValueError, match=r"gt_rel: expected N >= 4 \(snippet_length - 1 .*\(3, 4, 4\)"):
         snippet_pose_errors(eye[:3], eye[:3])
     with pytest.raises(ValueError, match="snippet_length"):
         snippet_pose_errors(eye, eye, snippet_length=1)
