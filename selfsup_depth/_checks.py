@@ -90,6 +90,10 @@ def check_same_device(tensors: Sequence[tuple[str, torch.Tensor]]) -> None:
 
 def check_finite(x: torch.Tensor, name: str) -> None:
     """Raise `ValueError` if `x` holds NaN or infinity."""
+    # Fast path: one reduction. A finite sum means every entry is finite; a non-finite sum can
+    # also be an overflow of finite entries, so that case is settled by the exact test.
+    if x.numel() == 0 or bool(torch.isfinite(x.sum())):
+        return
     if not bool(torch.isfinite(x).all()):
         bad = int((~torch.isfinite(x)).sum())
         raise ValueError(f"{name}: expected finite values, got {bad} NaN or infinite entries")

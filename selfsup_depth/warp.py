@@ -151,7 +151,7 @@ def warp_frame(
         # Bound coordinates far outside the image: keeps grid_sample finite for points near z = 0.
         grid = xy.clamp(-1e3, 1e3).transpose(1, 2).reshape(batch, height, width, 2)
         with torch.no_grad():
-            inside = (xy.abs() <= 1.0 + 1e-6).all(dim=1, keepdim=True)
+            inside = xy.abs().amax(dim=1, keepdim=True) <= 1.0 + 1e-6
             valid = inside & (z > eps) & (depth > 0)
         warped = _sample(source, grid, mode, padding_mode)
     return warped, valid.reshape(batch, 1, height, width).to(source.dtype)
@@ -310,6 +310,6 @@ def forward_splat_occupancy(flow: torch.Tensor, threshold: float = 0.95) -> torc
         tensor([[0., 1., 1.],
                 [0., 1., 1.]])
     """
-    if not 0.0 <= threshold:
+    if not threshold >= 0.0:
         raise ValueError(f"threshold: expected a non-negative weight, got {threshold}")
     return (forward_splat_weights(flow) > threshold).to(flow.dtype)
