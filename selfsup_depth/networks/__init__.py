@@ -1,0 +1,1 @@
+"""Reference networks: ResNet encoder, depth, pose and flow decoders, VGG features, a registry."""
