@@ -1,0 +1,194 @@
+r"""The pseudo-label depth loss of M-DASS (Eq. 2), and a source depth map carried into the target view.
+
+M-DASS runs the depth network on the occlusion-masked target and compares that prediction with a
+pseudo-label, over the pixels the occlusion mask kept:
+
+$$ L_{depth} = \frac{\sum_p |D_t(p) - D'(p)|\, M_t(p)}{\sum_p M_t(p)}. $$
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from selfsup_depth._checks import check_floating, check_same_device, check_shape
+from selfsup_depth.geometry import backproject, geometry_dtype, invert_transform
+from selfsup_depth.losses._common import check_like, check_map, check_mask, check_positive, masked_mean
+from selfsup_depth.warp import warp_frame
+
+__all__ = ["MaskedDepthL1", "masked_depth_l1", "source_depth_to_target"]
+
+
+def source_depth_to_target(
+    source_depth: torch.Tensor,
+    depth_tgt: torch.Tensor,
+    T_src_from_tgt: torch.Tensor,
+    K_tgt: torch.Tensor,
+    K_src: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""The source depth map seen from the target camera: the paper's \(D'_s\) of Eq. 2.
+
+    Warping a depth map is not warping an image: a depth value is the z of a point *in its own
+    camera*. So each source pixel is lifted to a 3D point \(X_s = D_s K_s^{-1} h(p_s)\), moved into
+    the target camera, \(X_t = (M^{t \to s})^{-1} X_s\), and its target-camera z is kept; that z map
+    is then sampled at each target pixel's correspondence (Eq. 1, from `depth_tgt`) with
+    :func:`~selfsup_depth.warp.warp_frame`. Where depth and pose are consistent the result equals
+    `depth_tgt`. (Sampling the raw source depth instead would be off by the motion along the optical
+    axis: for a forward move of 2 mm, every value by 2 mm.)
+
+    Args:
+        source_depth: z-depth of the source view `(B, 1, H_s, W_s)`, in the unit of the translation.
+        depth_tgt: z-depth of the target view `(B, 1, H, W)`, which locates the correspondences.
+        T_src_from_tgt: `(B, 4, 4)`, target-camera points to source-camera points.
+        K_tgt: pixel intrinsics of the target `(B, 3, 3)` or `(3, 3)`.
+        K_src: pixel intrinsics of the source; `None` means `K_tgt`.
+
+    Returns:
+        `(depth, valid)`, both `(B, 1, H, W)` in `source_depth`'s dtype: the source surface's depth in
+        the target camera, and 1 where it is usable: the warp's `valid` (in view, in front of the
+        source camera), all four sampled source pixels with positive depth, and a positive result.
+        Differentiable in all tensor inputs; :func:`masked_depth_l1` detaches it.
+
+    Examples:
+        >>> K = torch.tensor([[10.0, 0.0, 4.5], [0.0, 10.0, 3.5], [0.0, 0.0, 1.0]])
+        >>> T = torch.eye(4)[None].clone()
+        >>> T[0, 2, 3] = 2.0  # the source camera is 2 mm farther from the wall
+        >>> source_depth, depth_tgt = torch.full((1, 1, 8, 10), 12.0), torch.full((1, 1, 8, 10), 10.0)
+        >>> depth, valid = source_depth_to_target(source_depth, depth_tgt, T, K)
+        >>> torch.allclose(depth, depth_tgt), bool(valid.all())
+        (True, True)
+    """
+    check_floating(source_depth, "source_depth")
+    check_floating(depth_tgt, "depth_tgt")
+    dims = check_shape(depth_tgt, "B 1 H W", "depth_tgt")
+    check_shape(source_depth, "B 1 Hs Ws", "source_depth", {"B": dims["B"]})
+    check_floating(T_src_from_tgt, "T_src_from_tgt")
+    check_shape(T_src_from_tgt, "B 4 4", "T_src_from_tgt", {"B": dims["B"]})
+    check_same_device([("depth_tgt", depth_tgt), ("source_depth", source_depth), ("T_src_from_tgt", T_src_from_tgt)])
+    batch, _, src_h, src_w = source_depth.shape
+    dtype = geometry_dtype(source_depth, T_src_from_tgt)
+    with torch.autocast(source_depth.device.type, enabled=False):
+        points_src = backproject(source_depth, K_tgt if K_src is None else K_src).reshape(batch, 3, -1)
+        T_tgt_from_src = invert_transform(T_src_from_tgt.to(dtype))
+        z_tgt = T_tgt_from_src[:, 2:3, :3] @ points_src.to(dtype) + T_tgt_from_src[:, 2:3, 3:]
+        has_depth = (source_depth > 0).to(dtype).reshape(batch, 1, -1)
+        stacked = torch.cat([z_tgt, has_depth], dim=1).reshape(batch, 2, src_h, src_w)
+        warped, valid = warp_frame(stacked, depth_tgt, T_src_from_tgt, K_tgt, K_src)
+    depth = warped[:, :1]
+    with torch.no_grad():
+        # Bilinear sampling blends the four neighbours: all of them must carry depth.
+        valid = valid * (warped[:, 1:] > 1 - 1e-6) * (depth > 0)
+    return depth.to(source_depth.dtype), valid.to(source_depth.dtype)
+
+
+def masked_depth_l1(
+    depth_pred: torch.Tensor,
+    pseudo_label: torch.Tensor,
+    keep_mask: torch.Tensor,
+    *,
+    source_depth: torch.Tensor | None = None,
+    T_src_from_tgt: torch.Tensor | None = None,
+    K_tgt: torch.Tensor | None = None,
+    K_src: torch.Tensor | None = None,
+    eps: float = 1e-7,
+) -> torch.Tensor:
+    r"""M-DASS's masked pseudo-label depth L1 (Eq. 2), mean over the kept (non-occluded) pixels.
+
+    $$ L_{depth} = \frac{\sum_p |D_t(p) - \mathrm{sg}(D'(p))|\, M(p)}{\max(\sum_p M(p), \epsilon)} $$
+
+    where \(\mathrm{sg}\) stops the gradient: the pseudo-label is a target, never trained.
+
+    - Default: \(D' =\) `pseudo_label` (the depth predicted from the *unmasked* target) and
+      \(M = M_t =\) `keep_mask`.
+    - With `source_depth`, `T_src_from_tgt` and `K_tgt` (the text's \(D'_s\), "a spatial transformation
+      applied to the source frame depth map"): \(D' =\) :func:`source_depth_to_target` of the source
+      depth, with `pseudo_label` as the target depth that locates the correspondences, and
+      \(M = M_t \cdot valid\).
+
+    The paper writes a plain sum; the mean over the mask keeps the weight independent of the image
+    size and of the mask's area (the sum is the mean times \(\sum M_t\)).
+
+    Args:
+        depth_pred: depth predicted from the masked target `(B, 1, H, W)`, in the dataset's unit.
+        pseudo_label: depth predicted from the unmasked target `(B, 1, H, W)`, same unit; detached here.
+        keep_mask: `M_t` `(B, 1, H, W)`, 1 where the occlusion mask left the image alone
+            (floating point or bool).
+        source_depth: optional source-view depth `(B, 1, H_s, W_s)`, for the \(D'_s\) variant.
+        T_src_from_tgt: `(B, 4, 4)` pose, required with `source_depth`.
+        K_tgt: target pixel intrinsics `(B, 3, 3)` or `(3, 3)`, required with `source_depth`.
+        K_src: source pixel intrinsics; `None` means `K_tgt`.
+        eps: floor of the mask sum.
+
+    Returns:
+        Scalar tensor in the depth unit (0 for an all-zero mask).
+
+    Raises:
+        TypeError: non-floating depths or an integer mask.
+        ValueError: shapes that differ (naming both arguments), a missing pose or intrinsics for the
+            \(D'_s\) variant, or a pose given without `source_depth`.
+
+    Examples:
+        >>> pseudo_label = torch.full((1, 1, 4, 4), 5.0)
+        >>> depth_pred = pseudo_label.clone()
+        >>> depth_pred[..., :2, :2] = 9.0  # wrong inside the occluded square
+        >>> keep_mask = torch.ones(1, 1, 4, 4)
+        >>> keep_mask[..., :2, :2] = 0.0
+        >>> masked_depth_l1(depth_pred, pseudo_label, keep_mask)
+        tensor(0.)
+    """
+    check_map(depth_pred, "depth_pred", "B 1 H W")
+    check_like(pseudo_label, "pseudo_label", depth_pred, "depth_pred")
+    mask = check_mask(keep_mask, "keep_mask", depth_pred, "depth_pred")
+    check_positive(eps, "eps")
+    if source_depth is None:
+        for name, value in (("T_src_from_tgt", T_src_from_tgt), ("K_tgt", K_tgt), ("K_src", K_src)):
+            if value is not None:
+                raise ValueError(f"{name}: only used with source_depth (the D'_s variant), got a tensor")
+        target = pseudo_label.detach()
+    else:
+        for name, value in (("T_src_from_tgt", T_src_from_tgt), ("K_tgt", K_tgt)):
+            if value is None:
+                raise ValueError(f"{name}: required with source_depth (the D'_s variant), got None")
+        with torch.no_grad():
+            target, valid = source_depth_to_target(source_depth, pseudo_label, T_src_from_tgt, K_tgt, K_src)
+        target, mask = target.to(depth_pred.dtype), mask * valid.to(mask.dtype)
+    return masked_mean((depth_pred - target).abs(), mask, eps=eps)
+
+
+class MaskedDepthL1(nn.Module):
+    """Module form of :func:`masked_depth_l1` (Eq. 2), storing `eps`.
+
+    Args:
+        eps: floor of the mask sum.
+
+    Examples:
+        >>> loss = MaskedDepthL1()
+        >>> depth = torch.full((2, 1, 8, 8), 2.0)
+        >>> loss(depth, depth + 1, torch.ones(2, 1, 8, 8))
+        tensor(1.)
+    """
+
+    def __init__(self, eps: float = 1e-7) -> None:
+        super().__init__()
+        check_positive(eps, "eps")
+        self.eps = eps
+
+    def forward(
+        self,
+        depth_pred: torch.Tensor,
+        pseudo_label: torch.Tensor,
+        keep_mask: torch.Tensor,
+        *,
+        source_depth: torch.Tensor | None = None,
+        T_src_from_tgt: torch.Tensor | None = None,
+        K_tgt: torch.Tensor | None = None,
+        K_src: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Scalar Eq. 2 loss; see :func:`masked_depth_l1`."""
+        return masked_depth_l1(
+            depth_pred, pseudo_label, keep_mask,
+            source_depth=source_depth, T_src_from_tgt=T_src_from_tgt, K_tgt=K_tgt, K_src=K_src, eps=self.eps,
+        )
+
+    def extra_repr(self) -> str:
+        return f"eps={self.eps}"
