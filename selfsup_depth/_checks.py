@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import torch
 
 __all__ = [
+    "check_choice",
     "check_finite",
     "check_floating",
     "check_same_device",
@@ -97,3 +98,9 @@ def check_finite(x: torch.Tensor, name: str) -> None:
     if not bool(torch.isfinite(x).all()):
         bad = int((~torch.isfinite(x)).sum())
         raise ValueError(f"{name}: expected finite values, got {bad} NaN or infinite entries")
+
+
+def check_choice(value: object, choices: tuple[str, ...], name: str) -> None:
+    """Raise `ValueError` unless `value` is one of `choices`."""
+    if value not in choices:
+        raise ValueError(f"{name}: expected one of {choices}, got {value!r}")

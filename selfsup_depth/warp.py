@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from selfsup_depth._checks import (
+    check_choice,
     check_finite,
     check_floating,
     check_same_device,
@@ -26,11 +27,6 @@ __all__ = ["ViewSynthesis", "flow_warp", "forward_splat_occupancy", "forward_spl
 
 _PADDING_MODES = ("zeros", "border", "reflection")
 _SAMPLING_MODES = ("bilinear", "nearest")
-
-
-def _check_choice(value: str, choices: tuple[str, ...], name: str) -> None:
-    if value not in choices:
-        raise ValueError(f"{name}: expected one of {choices}, got {value!r}")
 
 
 def _check_batched_intrinsics(K: torch.Tensor, name: str, batch: int) -> torch.Tensor:
@@ -124,8 +120,8 @@ def warp_frame(
         check_floating(K_src, "K_src")
         tensors.append(("K_src", K_src))
     check_same_device(tensors)
-    _check_choice(padding_mode, _PADDING_MODES, "padding_mode")
-    _check_choice(mode, _SAMPLING_MODES, "mode")
+    check_choice(padding_mode, _PADDING_MODES, "padding_mode")
+    check_choice(mode, _SAMPLING_MODES, "mode")
     K_tgt = _check_batched_intrinsics(K_tgt, "K_tgt", batch)
     K_src = K_tgt if K_src is None else _check_batched_intrinsics(K_src, "K_src", batch)
     check_finite(depth_tgt, "depth_tgt")
@@ -175,8 +171,8 @@ class ViewSynthesis(nn.Module):
 
     def __init__(self, padding_mode: str = "zeros", mode: str = "bilinear", eps: float = 1e-6) -> None:
         super().__init__()
-        _check_choice(padding_mode, _PADDING_MODES, "padding_mode")
-        _check_choice(mode, _SAMPLING_MODES, "mode")
+        check_choice(padding_mode, _PADDING_MODES, "padding_mode")
+        check_choice(mode, _SAMPLING_MODES, "mode")
         self.padding_mode, self.mode, self.eps = padding_mode, mode, eps
 
     def forward(
@@ -234,8 +230,8 @@ def flow_warp(
     dims = _check_flow(flow)
     check_shape(source, "B C H W", "source", dims)
     check_same_device([("source", source), ("flow", flow)])
-    _check_choice(padding_mode, _PADDING_MODES, "padding_mode")
-    _check_choice(mode, _SAMPLING_MODES, "mode")
+    check_choice(padding_mode, _PADDING_MODES, "padding_mode")
+    check_choice(mode, _SAMPLING_MODES, "mode")
     batch, height, width = dims["B"], dims["H"], dims["W"]
     if height < 2 or width < 2:
         raise ValueError(f"flow: expected a spatial size of at least 2x2, got {height}x{width}")

@@ -13,12 +13,6 @@ from selfsup_depth._checks import check_floating, check_same_device, check_shape
 __all__ = ["masked_mean"]
 
 
-def check_choice(value: str, choices: tuple[str, ...], name: str) -> None:
-    """Raise `ValueError` unless `value` is one of `choices`."""
-    if value not in choices:
-        raise ValueError(f"{name}: expected one of {choices}, got {value!r}")
-
-
 def check_positive(value: float, name: str, *, allow_zero: bool = False) -> None:
     """Raise `ValueError` unless `value` is a positive (or, with `allow_zero`, non-negative) number."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):

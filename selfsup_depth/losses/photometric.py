@@ -18,8 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from selfsup_depth._checks import check_floating, check_same_device, check_shape
-from selfsup_depth.losses._common import check_choice, check_like, check_map, check_min_size, check_positive
+from selfsup_depth._checks import check_choice, check_floating, check_same_device, check_shape
+from selfsup_depth.losses._common import check_like, check_map, check_min_size, check_positive
 
 __all__ = ["PhotometricLoss", "min_reprojection", "photometric_error", "ssim"]
 

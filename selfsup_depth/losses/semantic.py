@@ -13,8 +13,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from selfsup_depth._checks import check_same_device
-from selfsup_depth.losses._common import check_choice, check_like, check_map, check_mask, check_positive
+from selfsup_depth._checks import check_choice, check_same_device
+from selfsup_depth.losses._common import check_like, check_map, check_mask, check_positive
 from selfsup_depth.warp import warp_frame
 
 __all__ = ["SemanticConsistencyLoss", "semantic_consistency", "semantic_consistency_from_warped"]
