@@ -40,4 +40,6 @@ nav:
       - Segmentation (NMF): api/segmentation.md
       - Augmentation: api/augment.md
       - Losses: api/losses.md
+  - Data:
+      - Datasets: data/datasets.md
   - Benchmarks: benchmarks.md

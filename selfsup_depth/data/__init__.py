@@ -1,1 +1,40 @@
 """Datasets: the built-in synthetic endoscopy renderer and loaders for the real formats."""
+
+from selfsup_depth.data.base import FrameSequenceDataset
+from selfsup_depth.data.endoscopy import (
+    C3VD_EVAL_CROP,
+    C3VD_PINHOLE_K,
+    HAMLYN_RECTIFIED01_K,
+    C3VDDataset,
+    EndoSLAMUnityDataset,
+    HamlynDataset,
+    SERVCTDataset,
+    read_servct_calibration,
+    servct_valid_mask,
+)
+from selfsup_depth.data.scared import SCARED_K_NORM, SCAREDDataset, read_scared_depth, read_scared_pose
+from selfsup_depth.data.sfm_clip import SfMClip, SfMClipDataset, find_sfm_clip
+from selfsup_depth.data.splits import SplitLine, parse_split_lines, read_split_file
+
+__all__ = [
+    "C3VD_EVAL_CROP",
+    "C3VD_PINHOLE_K",
+    "HAMLYN_RECTIFIED01_K",
+    "SCARED_K_NORM",
+    "C3VDDataset",
+    "EndoSLAMUnityDataset",
+    "FrameSequenceDataset",
+    "HamlynDataset",
+    "SCAREDDataset",
+    "SERVCTDataset",
+    "SfMClip",
+    "SfMClipDataset",
+    "SplitLine",
+    "find_sfm_clip",
+    "parse_split_lines",
+    "read_scared_depth",
+    "read_scared_pose",
+    "read_servct_calibration",
+    "read_split_file",
+    "servct_valid_mask",
+]

@@ -1,0 +1,386 @@
+"""The shared machinery of the real-format loaders: split lines in, sample dicts out.
+
+:class:`FrameSequenceDataset` does everything that does not depend on a file layout: it parses the
+split (a file, a list of lines, or every frame found), checks that each line's files exist, reads the
+target frame and its neighbours (``frame_ids``), crops and resizes them, builds the image pyramid,
+scales K to match, reads ground-truth depth and poses where the format has them, calls the
+``transform`` hook, and handles bad data (``on_error="raise"`` or ``"skip"``). A subclass says where
+the files are and how to decode its depth; see :mod:`selfsup_depth.data.scared` for an example.
+
+A sample is a plain dict that `torch.utils.data.default_collate` batches (no tuple keys)::
+
+    sample["color"][frame_id][scale]      (3, H / 2**s, W / 2**s) float32 RGB in [0, 1]
+    sample["color_aug"][frame_id][scale]  the same after `transform` (the same tensors when None)
+    sample["K"][scale]                    (3, 3) float32 pixel intrinsics of that scale
+    sample["K_norm"]                      (3, 3) float32 intrinsics normalised by the image size
+    sample["depth_gt"]                    (1, Hg, Wg) float32 depth in the dataset's unit, 0 = invalid
+    sample["depth_mask"]                  (1, Hg, Wg) bool, where the format has validity masks
+    sample["depth_path"]                  str, with depth_gt
+    sample["T_cam_from_world"]            (4, 4) float32 pose of the target frame, where known
+    sample["T_src_from_tgt"][frame_id]    (4, 4) float32 for each source frame, with the pose
+    sample["paths"][frame_id]             str
+    sample["sequence"], sample["frame_index"], sample["side"]
+
+Resizing: each frame is cropped (optional ``crop``), resized to ``height x width`` with
+`cv2.INTER_AREA` (box antialiasing when shrinking, bilinear when enlarging), then each pyramid level
+is an `INTER_AREA` halving of the previous one, as Monodepth2 resizes each scale from the previous
+with PIL's antialiasing filter. K follows :func:`selfsup_depth.geometry.intrinsics_for_scale`: the
+normalised K times ``width // 2**s`` and ``height // 2**s``. That convention ignores the half-pixel
+shift of a resize, so `cx`, `cy` are up to 0.5 px off at each level, as in Monodepth2.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any, ClassVar
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from selfsup_depth.data.io import read_bgr, resize_image
+from selfsup_depth.data.splits import SplitLine, parse_split_lines, read_split_file
+from selfsup_depth.geometry import intrinsics_for_scale, pixel_to_normalized_intrinsics
+
+__all__ = ["FrameSequenceDataset", "Split"]
+
+logger = logging.getLogger(__name__)
+
+Split = str | os.PathLike | Sequence[str | SplitLine] | None
+Sample = dict[str, Any]
+
+
+@contextlib.contextmanager
+def _naming_line(line: SplitLine) -> Iterator[None]:
+    """Re-raise file and value errors with the split line appended to the message."""
+    try:
+        yield
+    except FileNotFoundError as err:
+        raise FileNotFoundError(f"{err} [split line {line.describe()}]") from err
+    except ValueError as err:
+        raise ValueError(f"{err} [split line {line.describe()}]") from err
+
+
+def _to_tensor(image: np.ndarray) -> torch.Tensor:
+    """`(H, W, 3)` uint8 -> `(3, H, W)` float32 in [0, 1].
+
+    In NumPy: torch's intra-op threads make this tiny op tens of times slower on a busy machine
+    when loading in the main process (DataLoader workers run single-threaded).
+    """
+    chw = np.empty((3, *image.shape[:2]), dtype=np.float32)
+    np.divide(image.transpose(2, 0, 1), np.float32(255.0), out=chw)
+    return torch.from_numpy(chw)
+
+
+class FrameSequenceDataset(Dataset):
+    """Base class of the real-format loaders (a `torch.utils.data.Dataset` of sample dicts).
+
+    Subclasses set their own attributes, then call ``super().__init__``, and implement
+    :meth:`image_path` and :meth:`pixel_intrinsics`; formats with depth also implement
+    :meth:`depth_path` and :meth:`read_depth`, formats with poses :meth:`pose`, and formats that can
+    list their own frames :meth:`discover`.
+
+    Args:
+        root: the data root; split folders are relative to it.
+        split: a split file, a list of split lines (strings or :class:`SplitLine`), or `None` for every
+            frame that :meth:`discover` finds.
+        height: output height in pixels (scale 0).
+        width: output width in pixels (scale 0).
+        frame_ids: frame offsets to load; must contain 0, the target.
+        num_scales: pyramid levels; level `s` is `(height // 2**s, width // 2**s)`.
+        load_depth: read ground-truth depth (ignored by formats without it).
+        load_pose: read poses (ignored by formats without them).
+        crop: optional box `(x0, y0, x1, y1)` in pixels of the stored frames, applied to frames, depth
+            and K before resizing (e.g. C3VD's `(200, 180, 1150, 900)`).
+        transform: optional `transform(sample) -> sample`, called last; it gets `color_aug` as copies of
+            `color` and must keep every scale, K and depth consistent (e.g. colour jitter, flips).
+        on_error: `"raise"` (default) fails on the first missing or corrupt file; `"skip"` logs a
+            warning naming the file and the split line, drops lines with missing files at
+            construction, and replaces a sample that fails to load by the next one that loads.
+        check_files: check at construction that every file of every line exists.
+
+    Raises:
+        FileNotFoundError: a missing root, split file or data file (with `on_error="raise"`), naming the
+            file and the split line.
+        ValueError: a bad argument, a malformed split line, or an empty split.
+
+    Examples:
+        A format whose frames are ``<root>/<folder>/<index>.png``:
+
+        >>> import tempfile, cv2
+        >>> class NumberedPNGs(FrameSequenceDataset):
+        ...     def image_path(self, line, offset):
+        ...         return self.root / line.folder / f"{line.frame + offset}.png"
+        ...     def pixel_intrinsics(self, line, image_size):
+        ...         return np.array([[50.0, 0.0, 20.0], [0.0, 50.0, 16.0], [0.0, 0.0, 1.0]])  # at 40x32
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     (Path(tmp) / "seq").mkdir()
+        ...     for i in range(3):
+        ...         _ = cv2.imwrite(f"{tmp}/seq/{i}.png", np.zeros((32, 40, 3), np.uint8))
+        ...     sample = NumberedPNGs(tmp, ["seq 1"], height=16, width=20, num_scales=2)[0]
+        >>> sorted(sample["color"]), sample["K"][1][0].tolist()  # K of the 10x8 level
+        ([-1, 0, 1], [12.5, 0.0, 5.0])
+    """
+
+    has_depth: ClassVar[bool] = False
+    has_pose: ClassVar[bool] = False
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: Split = None,
+        *,
+        height: int = 256,
+        width: int = 320,
+        frame_ids: Sequence[int] = (0, -1, 1),
+        num_scales: int = 4,
+        load_depth: bool = True,
+        load_pose: bool = False,
+        crop: tuple[int, int, int, int] | None = None,
+        transform: Callable[[Sample], Sample] | None = None,
+        on_error: str = "raise",
+        check_files: bool = True,
+    ) -> None:
+        if on_error not in ("raise", "skip"):
+            raise ValueError(f"on_error: expected 'raise' or 'skip', got {on_error!r}")
+        if num_scales < 1 or height // 2 ** (num_scales - 1) < 1 or width // 2 ** (num_scales - 1) < 1:
+            raise ValueError(f"height, width, num_scales: {height}x{width} cannot make {num_scales} scales")
+        frame_ids = tuple(int(f) for f in frame_ids)
+        if 0 not in frame_ids or len(set(frame_ids)) != len(frame_ids):
+            raise ValueError(f"frame_ids: expected distinct offsets including 0, got {frame_ids}")
+        if crop is not None and (len(crop) != 4 or not (0 <= crop[0] < crop[2] and 0 <= crop[1] < crop[3])):
+            raise ValueError(f"crop: expected (x0, y0, x1, y1) with x0 < x1 and y0 < y1, got {crop}")
+        if transform is not None and not callable(transform):
+            raise TypeError(f"transform: expected a callable sample -> sample, got {type(transform).__name__}")
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"data root {str(self.root)!r} does not exist or is not a folder")
+        self.height, self.width, self.num_scales = int(height), int(width), int(num_scales)
+        self.frame_ids = frame_ids
+        self.load_depth = bool(load_depth) and self.has_depth
+        self.load_pose = bool(load_pose) and self.has_pose
+        self.crop = None if crop is None else tuple(int(c) for c in crop)
+        self.transform = transform
+        self.on_error = on_error
+        self._bad: set[int] = set()
+        lines = self._parse_split(split)
+        self.lines: list[SplitLine] = self._check_files(lines) if check_files else lines
+        if not self.lines:
+            raise ValueError(f"no usable samples under {str(self.root)!r} (split {split!r})")
+
+    # -- what a subclass provides -------------------------------------------------------------------
+
+    def image_path(self, line: SplitLine, offset: int) -> Path:
+        """The colour frame at `offset` from the line's frame."""
+        raise NotImplementedError
+
+    def pixel_intrinsics(self, line: SplitLine, image_size: tuple[int, int]) -> np.ndarray:
+        """`(3, 3)` pixel K of the stored frames of `line`, whose size `(H, W)` is `image_size`."""
+        raise NotImplementedError
+
+    def depth_path(self, line: SplitLine) -> Path:
+        """The ground-truth file of the target frame (formats with depth)."""
+        raise NotImplementedError
+
+    def read_depth(self, path: Path, line: SplitLine) -> tuple[np.ndarray, np.ndarray | None]:
+        """Decode `path`: `(H, W)` float32 depth in the dataset's unit (0 or NaN = invalid), mask or None."""
+        raise NotImplementedError
+
+    def pose(self, line: SplitLine, offset: int) -> np.ndarray:
+        """`(4, 4)` float64 `T_cam_from_world` of the frame at `offset` (formats with poses)."""
+        raise NotImplementedError
+
+    def extra_files(self, line: SplitLine) -> list[Path]:
+        """Other files a line needs (calibration, pose files), checked at construction."""
+        return []
+
+    def extra_entries(self, line: SplitLine, image_size: tuple[int, int], box: tuple[int, int, int, int]) -> Sample:
+        """Format-specific sample entries (e.g. an image mask); `box` is the crop `(x0, y0, x1, y1)`."""
+        return {}
+
+    def discover(self) -> list[SplitLine]:
+        """Every usable line under the root, for `split=None`."""
+        raise ValueError(f"{type(self).__name__}: this format needs a split (a file or a list of lines)")
+
+    # -- helpers for subclasses ---------------------------------------------------------------------
+
+    def lines_for_frames(self, folder: str, frames: Sequence[int], side: str = "l") -> list[SplitLine]:
+        """Split lines for the frames of `folder` whose neighbours (`frame_ids`) are all in `frames`."""
+        available = set(frames)
+        return [
+            SplitLine(folder, frame, side, "<discovered>", number, f"{folder} {frame} {side}")
+            for number, frame in enumerate(sorted(available), start=1)
+            if all(frame + offset in available for offset in self.frame_ids)
+        ]
+
+    # -- the machinery --------------------------------------------------------------------------------
+
+    def _parse_split(self, split: Split) -> list[SplitLine]:
+        if split is None:
+            return self.discover()
+        if isinstance(split, (str, os.PathLike)):
+            return read_split_file(split)
+        items = list(split)
+        if all(isinstance(item, SplitLine) for item in items):
+            return items
+        if all(isinstance(item, str) for item in items):
+            return parse_split_lines(items)
+        raise TypeError("split: expected a file path, a list of strings or a list of SplitLine")
+
+    def required_files(self, line: SplitLine) -> list[Path]:
+        """Every file `line` needs: its frames, its depth when loaded, and :meth:`extra_files`."""
+        files = [self.image_path(line, offset) for offset in self.frame_ids]
+        if self.load_depth:
+            files.append(self.depth_path(line))
+        return files + self.extra_files(line)
+
+    def _check_files(self, lines: list[SplitLine]) -> list[SplitLine]:
+        listings: dict[Path, set[str]] = {}
+
+        def exists(path: Path) -> bool:
+            # One directory listing per folder instead of one stat per file.
+            names = listings.get(path.parent)
+            if names is None:
+                names = set(os.listdir(path.parent)) if path.parent.is_dir() else set()
+                listings[path.parent] = names
+            return path.name in names
+
+        kept, dropped = [], []
+        for line in lines:
+            with _naming_line(line):
+                missing = next((path for path in self.required_files(line) if not exists(path)), None)
+            if missing is None:
+                kept.append(line)
+                continue
+            message = f"{self._describe_missing(missing)} [split line {line.describe()}]"
+            if self.on_error == "raise":
+                raise FileNotFoundError(message)
+            dropped.append(message)
+        if dropped:
+            logger.warning("skipping %d of %d split lines with missing files; first: %s",
+                           len(dropped), len(lines), dropped[0])
+        return kept
+
+    def _describe_missing(self, path: Path) -> str:
+        folder = path.parent
+        while folder != folder.parent and not folder.exists():
+            folder = folder.parent
+        if folder == path.parent:
+            return f"file {str(path)!r} not found"
+        return f"file {str(path)!r} not found ({str(folder)!r} has no {path.relative_to(folder).parts[0]!r})"
+
+    def __len__(self) -> int:
+        return len(self.lines)
+
+    def __getitem__(self, index: int) -> Sample:
+        if self.on_error == "raise":
+            return self._load(index)
+        for attempt in range(len(self)):
+            candidate = (index + attempt) % len(self)
+            if candidate in self._bad:
+                continue
+            try:
+                return self._load(candidate)
+            except (OSError, ValueError) as err:
+                self._bad.add(candidate)
+                logger.warning("skipping sample %d: %s", candidate, err)
+        raise RuntimeError(f"{type(self).__name__}: no sample could be loaded (all {len(self)} failed)")
+
+    def _load(self, index: int) -> Sample:
+        line = self.lines[index]
+        with _naming_line(line):
+            sample = self._build(line)
+        return self.transform(sample) if self.transform is not None else sample
+
+    def _crop_box(self, image_size: tuple[int, int], path: Path) -> tuple[int, int, int, int]:
+        height, width = image_size
+        if self.crop is None:
+            return 0, 0, width, height
+        x0, y0, x1, y1 = self.crop
+        if x1 > width or y1 > height:
+            raise ValueError(f"{str(path)!r}: crop {self.crop} does not fit the {height}x{width} frame")
+        return x0, y0, x1, y1
+
+    def _pyramid(self, image_bgr: np.ndarray) -> dict[int, torch.Tensor]:
+        level = cv2.cvtColor(resize_image(image_bgr, self.height, self.width), cv2.COLOR_BGR2RGB)
+        pyramid = {0: _to_tensor(level)}
+        for scale in range(1, self.num_scales):
+            level = resize_image(level, self.height // 2**scale, self.width // 2**scale)
+            pyramid[scale] = _to_tensor(level)
+        return pyramid
+
+    def _build(self, line: SplitLine) -> Sample:
+        target_path = self.image_path(line, 0)
+        target = read_bgr(target_path)
+        image_size = target.shape[:2]
+        x0, y0, x1, y1 = box = self._crop_box(image_size, target_path)
+        frames, paths = {}, {}
+        for offset in self.frame_ids:
+            path = self.image_path(line, offset)
+            image = target if offset == 0 else read_bgr(path)
+            if image.shape[:2] != image_size:
+                raise ValueError(f"{str(path)!r}: frame is {image.shape[0]}x{image.shape[1]}, but the target "
+                                 f"{str(target_path)!r} is {image_size[0]}x{image_size[1]}")
+            frames[offset] = self._pyramid(image[y0:y1, x0:x1])
+            paths[offset] = str(path)
+        K_stored = np.asarray(self.pixel_intrinsics(line, image_size), dtype=np.float64)
+        if K_stored.shape != (3, 3) or not np.isfinite(K_stored).all():
+            raise ValueError(f"intrinsics of {line.folder!r}: expected a finite (3, 3) K, got shape {K_stored.shape}")
+        K_pixel = torch.from_numpy(K_stored.copy())
+        K_pixel[0, 2] -= x0
+        K_pixel[1, 2] -= y0
+        K_norm = pixel_to_normalized_intrinsics(K_pixel, y1 - y0, x1 - x0).float()
+        sample: Sample = {
+            "color": frames,
+            "color_aug": frames,
+            "K": {s: intrinsics_for_scale(K_norm, self.height, self.width, s) for s in range(self.num_scales)},
+            "K_norm": K_norm,
+            "paths": paths,
+            "sequence": line.folder,
+            "frame_index": line.frame,
+            "side": line.side,
+        }
+        if self.transform is not None:
+            sample["color_aug"] = {f: {s: t.clone() for s, t in levels.items()} for f, levels in frames.items()}
+        sample.update(self.extra_entries(line, image_size, box))
+        if self.load_depth:
+            sample.update(self.depth_sample(line, image_size, box, K_norm))
+        if self.load_pose:
+            sample.update(self.pose_sample(line))
+        return sample
+
+    def depth_sample(
+        self, line: SplitLine, image_size: tuple[int, int], box: tuple[int, int, int, int], K_norm: torch.Tensor
+    ) -> Sample:
+        """The `depth_gt` (and `depth_mask`, `depth_path`) entries of a sample, cropped like the frames."""
+        path = self.depth_path(line)
+        depth, mask = self.read_depth(path, line)
+        if depth.shape != tuple(image_size):
+            raise ValueError(f"{str(path)!r}: depth is {depth.shape[0]}x{depth.shape[1]}, but the frame "
+                             f"{str(self.image_path(line, 0))!r} is {image_size[0]}x{image_size[1]}")
+        depth = np.nan_to_num(depth.astype(np.float32, copy=False), nan=0.0, posinf=0.0, neginf=0.0)
+        depth[depth < 0] = 0.0
+        x0, y0, x1, y1 = box
+        entries: Sample = {"depth_gt": torch.from_numpy(np.ascontiguousarray(depth[None, y0:y1, x0:x1]))}
+        if mask is not None:
+            entries["depth_mask"] = torch.from_numpy(np.ascontiguousarray(mask[None, y0:y1, x0:x1], dtype=bool))
+        entries["depth_path"] = str(path)
+        return entries
+
+    def pose_sample(self, line: SplitLine) -> Sample:
+        """`T_cam_from_world` of the target and `T_src_from_tgt` of each source frame."""
+        poses = {offset: np.asarray(self.pose(line, offset), dtype=np.float64) for offset in self.frame_ids}
+        world_from_target = np.linalg.inv(poses[0])
+        entries: Sample = {"T_cam_from_world": torch.from_numpy(poses[0].astype(np.float32))}
+        if len(self.frame_ids) > 1:
+            entries["T_src_from_tgt"] = {
+                offset: torch.from_numpy((poses[offset] @ world_from_target).astype(np.float32))
+                for offset in self.frame_ids
+                if offset != 0
+            }
+        return entries

@@ -1,0 +1,247 @@
+"""SCARED (MICCAI EndoVis 2019) in the AF-SfMLearner layout and the EndoDAC layout.
+
+Two layouts of the same extracted data (``datasets_protocols.md`` §1.2):
+
+- ``layout="af"`` (AF-SfMLearner, IID-SfMLearner, DARES, ...)::
+
+      <root>/datasetX/keyframeY/image_02/data/{frame:010d}.png              left frames (image_03: right)
+      <root>/datasetX/keyframeY/image_02/data/groundtruth/scene_points{frame-1:06d}.tiff
+      <root>/datasetX/keyframeY/image_02/data/frame_data/frame_data{frame-1:06d}.json
+
+  ffmpeg numbers the PNGs from 1, SCARED's TIFF and JSON files from 0: image index = split frame,
+  ground-truth index = split frame - 1.
+- ``layout="endodac"``::
+
+      <root>/{train|test}/datasetX/keyframeY/data/{left|right}/frame_data{frame-1:06d}.png
+      <root>/{train|test}/datasetX/keyframeY/data/scene_points/scene_points{frame-1:06d}.tiff
+      <root>/{train|test}/datasetX/keyframeY/data/frame_data/frame_data{frame-1:06d}.json
+
+  ``train`` for datasets 1-7, ``test`` for 8 and 9; image and ground-truth index = split frame - 1.
+
+The offsets are explicit (``image_index_offset``, ``gt_index_offset``) because projects disagree:
+IID-SfMLearner reads ``scene_points{frame:06d}`` for frame ``frame`` with the same split files
+(``gt_index_offset=0``). Depth is Z of the scene-points TIFF in mm (:func:`read_scared_depth`);
+intrinsics are AF-SfMLearner's fixed normalised K for every keyframe.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from selfsup_depth.data.base import FrameSequenceDataset, Sample, Split
+from selfsup_depth.data.io import read_unchanged
+from selfsup_depth.data.splits import SplitLine
+
+__all__ = ["SCARED_K_NORM", "SCAREDDataset", "read_scared_depth", "read_scared_pose"]
+
+SCARED_K_NORM = np.array([[0.82, 0.0, 0.5], [0.0, 1.02, 0.5], [0.0, 0.0, 1.0]])
+"""AF-SfMLearner's normalised intrinsics for all of SCARED (about 1050 x 1044 px at 1280x1024)."""
+
+_LAYOUT_OFFSETS = {"af": (0, -1), "endodac": (-1, -1)}  # (image, ground truth) index offsets
+
+
+def read_scared_depth(path: str | os.PathLike, *, view: str = "left", doubled: bool = True) -> np.ndarray:
+    """Depth (Z, mm) from a SCARED scene-points TIFF: float32 `(H, W, 3)` = X, Y, Z in file order.
+
+    The sequence TIFFs stack both views (2048 x 1280: left rows 0-1023, right rows 1024-2047); the
+    keyframe ``left_depth_map.tiff`` holds one view (``doubled=False``). OpenCV returns a
+    3-channel TIFF in **reversed (BGR) channel order**: a file whose samples are X, Y, Z reads as
+    Z, Y, X, so Z is channel 0 here (``tifffile`` would give it as channel 2). Tested against a
+    hand-built TIFF, see ``tests/test_data_loaders.py``. Unknown pixels (NaN in keyframe files, a
+    zero vector in the interpolated sequences) and non-positive Z become 0.
+
+    Args:
+        path: ``scene_points%06d.tiff`` (or a keyframe ``*_depth_map.tiff`` with ``doubled=False``).
+        view: ``"left"`` (top half) or ``"right"`` (bottom half) of a doubled TIFF.
+        doubled: whether the TIFF stacks the two views vertically.
+
+    Returns:
+        `(H, W)` float32 depth in mm, 0 where unknown (`H` = 1024 for SCARED).
+
+    Raises:
+        FileNotFoundError: if the file does not exist.
+        ValueError: if it is not a float 3-channel image, or a doubled TIFF has an odd height.
+
+    Examples:
+        >>> import tempfile, cv2
+        >>> xyz = np.zeros((4, 3, 3), np.float32); xyz[..., 2] = 50.0; xyz[0, 0, 2] = np.nan
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     _ = cv2.imwrite(f"{tmp}/p.tiff", xyz[..., ::-1])  # cv2 reverses on write: file order X, Y, Z
+        ...     read_scared_depth(f"{tmp}/p.tiff").tolist()
+        [[0.0, 50.0, 50.0], [50.0, 50.0, 50.0]]
+    """
+    if view not in ("left", "right"):
+        raise ValueError(f"view: expected 'left' or 'right', got {view!r}")
+    points = read_unchanged(path)
+    if points.ndim != 3 or points.shape[2] not in (3, 4) or points.dtype.kind != "f":
+        raise ValueError(f"{str(path)!r}: expected a float X, Y, Z image, got {points.dtype} of shape {points.shape}")
+    z = points[:, :, 0]  # the file's third channel (see the docstring)
+    if doubled:
+        if z.shape[0] % 2:
+            raise ValueError(f"{str(path)!r}: a two-view scene-points image needs an even height, got {z.shape[0]}")
+        half = z.shape[0] // 2
+        z = z[:half] if view == "left" else z[half:]
+    z = z.astype(np.float32)
+    z[~(np.isfinite(z) & (z > 0))] = 0.0
+    return z
+
+
+def read_scared_pose(path: str | os.PathLike) -> np.ndarray:
+    """`T_cam_from_world` `(4, 4)` float64 from a ``frame_data%06d.json``: the inverse of ``camera-pose``.
+
+    ``camera-pose`` is the da Vinci kinematic pose of the camera (camera to world, mm); EndoDAC
+    uses its inverse the same way.
+
+    Raises:
+        FileNotFoundError: if the file does not exist.
+        ValueError: if it is not JSON with a 4x4 ``camera-pose``, naming the file.
+
+    Examples:
+        >>> import tempfile
+        >>> pose = np.eye(4); pose[2, 3] = 5.0
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     _ = (Path(tmp) / "f.json").write_text(json.dumps({"camera-pose": pose.tolist()}))
+        ...     float(read_scared_pose(Path(tmp) / "f.json")[2, 3])
+        -5.0
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{str(path)!r}: frame_data file not found")
+    try:
+        pose = np.asarray(json.loads(path.read_text(encoding="utf-8"))["camera-pose"], dtype=np.float64)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{str(path)!r}: expected JSON with a 4x4 'camera-pose' ({type(err).__name__}: {err})") \
+            from None
+    if pose.shape != (4, 4) or not np.isfinite(pose).all():
+        raise ValueError(f"{str(path)!r}: 'camera-pose' must be a finite 4x4 matrix, got shape {pose.shape}")
+    return np.linalg.inv(pose)
+
+
+class SCAREDDataset(FrameSequenceDataset):
+    """SCARED frames, with depth (Z, mm) and kinematic poses when asked, in the AF or EndoDAC layout.
+
+    Args:
+        root: the data root of the layout (``<data_path>`` of AF-SfMLearner, the folder holding
+            ``train/`` and ``test/`` for EndoDAC).
+        split: split file (``splits/endovis/test_files.txt``), lines ``"datasetX/keyframeY frame side"``,
+            or `None` for every frame found (left views).
+        layout: ``"af"`` or ``"endodac"``.
+        gt_index_offset: added to the split frame to get the TIFF and JSON index; default -1 for both
+            layouts (SCARED's files are 0-based). Use 0 for IID-SfMLearner's convention.
+        image_index_offset: added to the split frame to get the image index; default 0 (``af``) or -1
+            (``endodac``).
+        img_ext: image extension.
+        K_norm: normalised `(3, 3)` intrinsics; default :data:`SCARED_K_NORM`.
+        load_depth: read ground truth (off by default: AF-SfMLearner trains without it).
+        load_pose: read ``T_cam_from_world`` from ``frame_data`` (off by default).
+        **kwargs: `height`, `width`, `frame_ids`, `num_scales`, `crop`, `transform`, `on_error`,
+            `check_files` of :class:`~selfsup_depth.data.base.FrameSequenceDataset`.
+
+    Examples:
+        >>> import tempfile, cv2
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> frames = Path(tmp.name) / "dataset1/keyframe1/image_02/data"; frames.mkdir(parents=True)
+        >>> for i in (1, 2, 3):
+        ...     _ = cv2.imwrite(str(frames / f"{i:010d}.png"), np.full((32, 40, 3), 10 * i, np.uint8))
+        >>> data = SCAREDDataset(tmp.name, ["dataset1/keyframe1\\t2\\tl"], height=16, width=20, num_scales=2)
+        >>> sample = data[0]
+        >>> sample["color"][1][1].shape, sample["paths"][-1].endswith("0000000001.png")
+        (torch.Size([3, 8, 10]), True)
+        >>> sample["K"][0][0].tolist()  # 0.82 * 20, 0, 0.5 * 20
+        [16.399999618530273, 0.0, 10.0]
+        >>> tmp.cleanup()
+    """
+
+    has_depth = True
+    has_pose = True
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: Split = None,
+        *,
+        layout: str = "af",
+        gt_index_offset: int | None = None,
+        image_index_offset: int | None = None,
+        img_ext: str = ".png",
+        K_norm: np.ndarray | Sequence[Sequence[float]] | None = None,
+        load_depth: bool = False,
+        load_pose: bool = False,
+        transform: Callable[[Sample], Sample] | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if layout not in _LAYOUT_OFFSETS:
+            raise ValueError(f"layout: expected one of {sorted(_LAYOUT_OFFSETS)}, got {layout!r}")
+        default_image, default_gt = _LAYOUT_OFFSETS[layout]
+        self.layout = layout
+        self.image_index_offset = default_image if image_index_offset is None else int(image_index_offset)
+        self.gt_index_offset = default_gt if gt_index_offset is None else int(gt_index_offset)
+        self.img_ext = img_ext
+        self.K_norm_stored = np.asarray(SCARED_K_NORM if K_norm is None else K_norm, dtype=np.float64)
+        if self.K_norm_stored.shape != (3, 3):
+            raise ValueError(f"K_norm: expected shape (3, 3), got {self.K_norm_stored.shape}")
+        super().__init__(root, split, load_depth=load_depth, load_pose=load_pose, transform=transform, **kwargs)
+
+    def _data_folder(self, line: SplitLine) -> Path:
+        if self.layout == "af":
+            return self.root / line.folder
+        match = re.match(r"dataset(\d+)", line.folder)
+        if match is None:
+            raise ValueError(f"EndoDAC layout: folder {line.folder!r} does not start with 'datasetN'")
+        return self.root / ("train" if int(match.group(1)) < 8 else "test") / line.folder / "data"
+
+    def image_path(self, line: SplitLine, offset: int) -> Path:
+        index = line.frame + offset + self.image_index_offset
+        if self.layout == "af":
+            return self._data_folder(line) / ("image_02" if line.side == "l" else "image_03") / "data" / (
+                f"{index:010d}{self.img_ext}")
+        side = "left" if line.side == "l" else "right"
+        return self._data_folder(line) / side / f"frame_data{index:06d}{self.img_ext}"
+
+    def _gt_folder(self, line: SplitLine, kind: str) -> Path:
+        if self.layout == "af":
+            return self._data_folder(line) / "image_02" / "data" / ("groundtruth" if kind == "depth" else kind)
+        return self._data_folder(line) / ("scene_points" if kind == "depth" else kind)
+
+    def depth_path(self, line: SplitLine) -> Path:
+        return self._gt_folder(line, "depth") / f"scene_points{line.frame + self.gt_index_offset:06d}.tiff"
+
+    def _pose_path(self, line: SplitLine, offset: int) -> Path:
+        return self._gt_folder(line, "frame_data") / f"frame_data{line.frame + offset + self.gt_index_offset:06d}.json"
+
+    def read_depth(self, path: Path, line: SplitLine) -> tuple[np.ndarray, None]:
+        return read_scared_depth(path, view="left" if line.side == "l" else "right"), None
+
+    def pose(self, line: SplitLine, offset: int) -> np.ndarray:
+        return read_scared_pose(self._pose_path(line, offset))
+
+    def extra_files(self, line: SplitLine) -> list[Path]:
+        return [self._pose_path(line, offset) for offset in self.frame_ids] if self.load_pose else []
+
+    def pixel_intrinsics(self, line: SplitLine, image_size: tuple[int, int]) -> np.ndarray:
+        height, width = image_size
+        return self.K_norm_stored * np.array([[width], [height], [1.0]])
+
+    def discover(self) -> list[SplitLine]:
+        """Left frames of every ``datasetX/keyframeY`` under the root."""
+        if self.layout == "af":
+            pattern, folders = re.compile(r"(\d{10})" + re.escape(self.img_ext) + "$"), []
+            for keyframe in sorted(self.root.glob("dataset*/keyframe*")):
+                folders.append((f"{keyframe.parent.name}/{keyframe.name}", keyframe / "image_02" / "data"))
+        else:
+            pattern, folders = re.compile(r"frame_data(\d{6})" + re.escape(self.img_ext) + "$"), []
+            for keyframe in sorted(self.root.glob("*/dataset*/keyframe*")):
+                folders.append((f"{keyframe.parent.name}/{keyframe.name}", keyframe / "data" / "left"))
+        lines = []
+        for folder, images in folders:
+            names = os.listdir(images) if images.is_dir() else []
+            frames = [int(m.group(1)) - self.image_index_offset for m in map(pattern.match, names) if m]
+            lines += self.lines_for_frames(folder, frames)
+        return lines
