@@ -40,6 +40,7 @@ nav:
       - Segmentation (NMF): api/segmentation.md
       - Augmentation: api/augment.md
       - Losses: api/losses.md
+      - Networks: api/networks.md
   - Data:
       - Datasets: data/datasets.md
   - Benchmarks: benchmarks.md

@@ -1,1 +1,48 @@
-"""Reference networks: ResNet encoder, depth, pose and flow decoders, VGG features, a registry."""
+"""Reference networks: ResNet encoder, depth, pose and flow decoders, VGG features, a registry.
+
+Encoders expose `out_channels` (and `reductions`); decoders are built from that list, so any
+encoder with five feature maps plugs into any decoder. Parameter names are torchvision's, so local
+torchvision or timm weights load (`create_model(name, weights="resnet18.pth")`); nothing is
+downloaded.
+"""
+
+from selfsup_depth.networks.depth_decoder import (
+    DEFAULT_DECODER_CHANNELS,
+    DepthDecoder,
+    DepthNet,
+    MultiScaleDecoder,
+    disp_to_depth,
+)
+from selfsup_depth.networks.flow import PositionNet, TransformNet
+from selfsup_depth.networks.inputs import crop_to_multiple, pad_to_multiple, padded_size
+from selfsup_depth.networks.pose_decoder import PoseDecoder, PoseNet
+from selfsup_depth.networks.registry import create_model, list_models, register_model
+from selfsup_depth.networks.resnet import IMAGENET_MEAN, IMAGENET_STD, ResnetEncoder
+from selfsup_depth.networks.vgg import VGGFeatures
+from selfsup_depth.networks.weights import WeightsError, WeightsReport, load_weights, read_state_dict
+
+__all__ = [
+    "DEFAULT_DECODER_CHANNELS",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "DepthDecoder",
+    "DepthNet",
+    "MultiScaleDecoder",
+    "PoseDecoder",
+    "PoseNet",
+    "PositionNet",
+    "ResnetEncoder",
+    "TransformNet",
+    "VGGFeatures",
+    "WeightsError",
+    "WeightsReport",
+    "create_model",
+    "crop_to_multiple",
+    "disp_to_depth",
+    "list_models",
+    "load_weights",
+    "pad_to_multiple",
+    "padded_size",
+    "read_state_dict",
+    "register_model",
+]

@@ -1,0 +1,217 @@
+"""Loading local torchvision- or timm-format weights into our networks; nothing is ever downloaded.
+
+`load_weights(model, "resnet18.pth")` reads the file with `torch.load(..., weights_only=True)`, so
+a pickle that carries code is refused. It then
+
+1. unwraps checkpoint containers (`{"state_dict": ...}`, `{"model": ...}`, ...) and drops entries
+   that are not tensors (Monodepth2's `height`, `width`, `use_stereo`);
+2. strips a prefix shared by every key (`module.`, `model.`, `encoder.`, `backbone.`, `_orig_mod.`);
+3. loads into the whole model, or into `model.encoder` when the keys fit the encoder better
+   (an ImageNet ResNet file into a `DepthNet`, whose decoder then keeps its random initialisation);
+4. ignores classifier keys (`fc.*`, `classifier.*`, timm's `head.*` and `pre_logits.*`) and layers
+   a model declares it does not have (a VGG cut at block 3), logging them;
+5. adapts shapes a model knows how to (3-channel `conv1` weights tiled over N stacked frames, /N);
+6. reports missing, unexpected and shape-mismatched keys: an error naming them, or with
+   `strict=False` a warning, loading every key that matches.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import pickle
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+__all__ = ["WeightsError", "WeightsReport", "load_weights", "read_state_dict"]
+
+logger = logging.getLogger(__name__)
+
+_CONTAINER_KEYS = ("state_dict", "model_state_dict", "model", "module", "net", "network")
+_WRAPPER_PREFIXES = ("module.", "_orig_mod.", "model.", "encoder.", "backbone.")
+_CLASSIFIER_PREFIXES = ("fc.", "classifier.", "head.", "pre_logits.", "last_linear.")
+_MAX_NAMED = 8
+
+
+class WeightsError(RuntimeError):
+    """A weights file that cannot be read safely, or whose keys do not match the model."""
+
+
+@dataclass
+class WeightsReport:
+    """What `load_weights` did: the target (`"model"` or `"model.encoder"`) and the keys by fate."""
+
+    target: str = "model"
+    loaded: list[str] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+    unexpected: list[str] = field(default_factory=list)
+    mismatched: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
+    ignored: list[str] = field(default_factory=list)
+    adapted: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """True when every model key was loaded and no key of the file was left unexplained."""
+        return not (self.missing or self.unexpected or self.mismatched)
+
+    def describe(self) -> str:
+        """A readable summary that names the keys that did not match."""
+
+        def names(keys: list[str]) -> str:
+            more = f", ... ({len(keys) - _MAX_NAMED} more)" if len(keys) > _MAX_NAMED else ""
+            return ", ".join(keys[:_MAX_NAMED]) + more
+
+        parts = [f"{len(self.loaded)} tensors loaded into {self.target}"]
+        if self.missing:
+            parts.append(f"{len(self.missing)} missing (in the model, not in the file): {names(self.missing)}")
+        if self.unexpected:
+            parts.append(f"{len(self.unexpected)} unexpected (in the file, not in the model): {names(self.unexpected)}")
+        if self.mismatched:
+            rows = [f"{k} (model {list(m)}, file {list(f)})" for k, m, f in self.mismatched]
+            parts.append(f"{len(self.mismatched)} with mismatched shapes: {names(rows)}")
+        if self.ignored:
+            parts.append(f"{len(self.ignored)} ignored (classifier / layers not in the model)")
+        if self.adapted:
+            parts.append(f"adapted: {names(self.adapted)}")
+        return "; ".join(parts)
+
+
+def read_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    """Read a state dict from a local file with `torch.load(..., weights_only=True)` and unwrap it.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        WeightsError: the file carries code (refused) or holds no tensors.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"weights: no such file {str(path)!r} (weights are never downloaded)")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:
+        raise WeightsError(
+            f"weights: refusing to load {str(path)!r}: it is not a plain tensor file "
+            f"(torch.load with weights_only=True rejected it: {str(error).splitlines()[0]})"
+        ) from error
+    return _unwrap(obj, str(path))
+
+
+def _unwrap(obj: Any, source: str) -> dict[str, torch.Tensor]:
+    """Descend into checkpoint containers; keep the tensor entries; strip wrapper prefixes."""
+    while isinstance(obj, Mapping) and not any(isinstance(v, torch.Tensor) for v in obj.values()):
+        inner = next((obj[k] for k in _CONTAINER_KEYS if isinstance(obj.get(k), Mapping)), None)
+        if inner is None:
+            break
+        obj = inner
+    if not isinstance(obj, Mapping):
+        raise WeightsError(f"weights: {source} holds a {type(obj).__name__}, expected a state dict")
+    dropped = [str(k) for k, v in obj.items() if not isinstance(v, torch.Tensor)]
+    state = {str(k): v for k, v in obj.items() if isinstance(v, torch.Tensor)}
+    if not state:
+        raise WeightsError(f"weights: {source} holds no tensors (top-level keys: {list(obj)[:_MAX_NAMED]})")
+    if dropped:
+        logger.info("weights: %s: dropped non-tensor entries %s", source, dropped)
+    stripped = True
+    while stripped:
+        stripped = False
+        for prefix in _WRAPPER_PREFIXES:
+            if all(k.startswith(prefix) for k in state):
+                state = {k[len(prefix) :]: v for k, v in state.items()}
+                stripped = True
+    return state
+
+
+def _choose_target(model: nn.Module, state: Mapping[str, torch.Tensor]) -> tuple[str, nn.Module]:
+    """The model, or its `encoder` when more of the file's keys name encoder parameters."""
+    encoder = getattr(model, "encoder", None)
+    if not isinstance(encoder, nn.Module):
+        return "model", model
+    keys = set(state)
+    overlap_model = len(keys & set(model.state_dict()))
+    overlap_encoder = len(keys & set(encoder.state_dict()))
+    return ("model.encoder", encoder) if overlap_encoder > overlap_model else ("model", model)
+
+
+def _is_ignored(target: nn.Module, key: str) -> bool:
+    hooks = [(prefix, m) for prefix, m in target.named_modules() if hasattr(m, "_ignored_weight_key")]
+    for prefix, module in hooks:
+        local = key[len(prefix) + 1 :] if prefix else key
+        if (not prefix or key.startswith(prefix + ".")) and module._ignored_weight_key(local):
+            return True
+    return key.startswith(_CLASSIFIER_PREFIXES)
+
+
+def _adapt(target: nn.Module, key: str, tensor: torch.Tensor) -> torch.Tensor | None:
+    for prefix, module in target.named_modules():
+        if hasattr(module, "_adapt_weight") and (not prefix or key.startswith(prefix + ".")):
+            adapted = module._adapt_weight(key[len(prefix) + 1 :] if prefix else key, tensor)
+            if adapted is not None:
+                return adapted
+    return None
+
+
+def load_weights(
+    model: nn.Module, weights: str | os.PathLike | Mapping[str, torch.Tensor], strict: bool = True
+) -> WeightsReport:
+    """Load a local torchvision/timm-format state dict (a file path or a mapping) into `model`.
+
+    See the module docs for the steps. BatchNorm `num_batches_tracked` buffers absent from old files
+    are not counted as missing.
+
+    Args:
+        model: the network to fill (its parameters are overwritten in place).
+        weights: path to a `.pth`/`.pt` file, or a state dict.
+        strict: raise `WeightsError` on missing, unexpected or mismatched keys; with False, load the
+            matching keys and log a warning naming the others.
+
+    Returns:
+        A `WeightsReport`.
+
+    Examples:
+        >>> from selfsup_depth.networks import ResnetEncoder
+        >>> source, encoder = ResnetEncoder(18), ResnetEncoder(18)
+        >>> state = {f"module.{k}": v for k, v in source.state_dict().items()}  # a DataParallel file
+        >>> state["module.fc.weight"] = torch.zeros(1000, 512)
+        >>> report = load_weights(encoder, state)
+        >>> report.ok, report.ignored
+        (True, ['fc.weight'])
+    """
+    source = str(weights) if isinstance(weights, str | os.PathLike) else "the given state dict"
+    state = read_state_dict(weights) if isinstance(weights, str | os.PathLike) else _unwrap(weights, source)
+    target_name, target = _choose_target(model, state)
+    expected = target.state_dict()
+    report = WeightsReport(target=target_name)
+    to_load: dict[str, torch.Tensor] = {}
+    for key, tensor in state.items():
+        if key not in expected:
+            (report.ignored if _is_ignored(target, key) else report.unexpected).append(key)
+            continue
+        if tensor.shape != expected[key].shape:
+            adapted = _adapt(target, key, tensor)
+            if adapted is None or adapted.shape != expected[key].shape:
+                report.mismatched.append((key, tuple(expected[key].shape), tuple(tensor.shape)))
+                continue
+            tensor = adapted
+            report.adapted.append(key)
+        to_load[key] = tensor
+        report.loaded.append(key)
+    report.missing = [k for k in expected if k not in state and not k.endswith("num_batches_tracked")]
+
+    message = f"weights from {source}: {report.describe()}"
+    if not report.ok:
+        if strict:
+            raise WeightsError(message + " (pass strict=False to load the matching keys only)")
+        logger.warning(message)
+    else:
+        logger.info(message)
+    if report.ignored:
+        logger.info("weights: ignored keys: %s", report.ignored)
+    if target_name == "model.encoder":
+        logger.info("weights: only the encoder was loaded; the other sub-networks keep their initialisation")
+    target.load_state_dict(to_load, strict=False)
+    return report
