@@ -1,0 +1,109 @@
+"""Run-folder logs of the engine: CSV files that survive a resume, and optional TensorBoard.
+
+:class:`CsvLog` appends one row per call and flushes it, so a crash loses nothing written. The
+header is written once; a row with a new column rewrites the file with the wider header (rare: a
+loss term that appears late). On resume, rows past the checkpoint's step are dropped, so that the
+log of an interrupted and resumed run reads like the log of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+__all__ = ["CsvLog", "open_tensorboard"]
+
+logger = logging.getLogger(__name__)
+
+
+class CsvLog:
+    """An append-only CSV file of dict rows.
+
+    Args:
+        path: the CSV file.
+        keep_until_step: `None` starts a new file (an old one is replaced); an int keeps the existing
+            rows whose ``step`` column is at most that (resume), and appends after them.
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "log.csv"
+        >>> log = CsvLog(path)
+        >>> log.write({"step": 1, "loss": 0.5})
+        >>> log.write({"step": 2, "loss": 0.25, "lr": 1e-4})
+        >>> path.read_text().splitlines()
+        ['step,loss,lr', '1,0.5,', '2,0.25,0.0001']
+        >>> CsvLog(path, keep_until_step=1).rows()
+        [{'step': '1', 'loss': '0.5', 'lr': ''}]
+    """
+
+    def __init__(self, path: str | os.PathLike, *, keep_until_step: int | None = None) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.columns: list[str] = []
+        if keep_until_step is None or not self.path.is_file():
+            self.path.unlink(missing_ok=True)
+            return
+        rows = self.rows()
+        kept = [row for row in rows if _step_of(row) <= keep_until_step]
+        with self.path.open(newline="") as handle:
+            self.columns = list(csv.DictReader(handle).fieldnames or [])
+        if len(kept) != len(rows):
+            logger.info("%s: dropped %d rows logged after step %d", self.path, len(rows) - len(kept), keep_until_step)
+            self._rewrite(kept)
+
+    def rows(self) -> list[dict[str, str]]:
+        """Every row in the file, as strings."""
+        if not self.path.is_file():
+            return []
+        with self.path.open(newline="") as handle:
+            return list(csv.DictReader(handle))
+
+    def _rewrite(self, rows: list[Mapping[str, Any]]) -> None:
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        with tmp.open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=self.columns, restval="")
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, self.path)
+
+    def write(self, row: Mapping[str, Any]) -> None:
+        """Append `row`; columns it lacks stay empty."""
+        new = [key for key in row if key not in self.columns]
+        if new and self.columns:
+            old_rows = self.rows()
+            self.columns.extend(new)
+            self._rewrite(old_rows)
+        elif new:
+            self.columns = list(row)
+            with self.path.open("w", newline="") as handle:
+                csv.DictWriter(handle, fieldnames=self.columns).writeheader()
+        with self.path.open("a", newline="") as handle:
+            csv.DictWriter(handle, fieldnames=self.columns, restval="").writerow(dict(row))
+            handle.flush()
+
+
+def _step_of(row: Mapping[str, str]) -> float:
+    try:
+        return float(row.get("step", "") or "nan")
+    except ValueError:
+        return float("nan")
+
+
+def open_tensorboard(log_dir: str | os.PathLike) -> Any:
+    """A `torch.utils.tensorboard.SummaryWriter` on `log_dir`, imported only now.
+
+    Raises:
+        ImportError: the `tensorboard` package is not installed (the message says how to get it).
+    """
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as err:
+        raise ImportError(
+            "tensorboard=True needs the 'tensorboard' package, which is not installed: "
+            "pip install tensorboard (or train with tensorboard=False; log.csv is always written)"
+        ) from err
+    return SummaryWriter(log_dir=str(log_dir))

@@ -1,0 +1,120 @@
+"""Settings and results of the training engine: `TrainerConfig`, `TrainResult`."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+__all__ = ["TrainResult", "TrainerConfig"]
+
+_AMP_CHOICES = ("auto", "fp16", "bf16", "off")
+_NAN_CHOICES = ("skip", "stop")
+
+
+@dataclasses.dataclass
+class TrainerConfig:
+    """Settings of the engine (the recipe's own settings live in its `RecipeConfig`).
+
+    Attributes:
+        run_dir: the run folder: ``config.json``, ``log.csv``, ``val.csv``, ``checkpoints/``, ``tensorboard/``.
+        epochs: epochs to train; `None` takes the recipe config's ``epochs``.
+        batch_size: batch size *per process*; `None` takes the recipe config's ``batch_size``.
+        max_steps: stop after this many steps in total (counted from the start of training, across
+            resumes), with a checkpoint; `None` for no limit.
+        num_workers: DataLoader worker processes.
+        seed: seeds Python, NumPy and torch (plus the rank), the sampler order and the workers.
+        deterministic: ``torch.use_deterministic_algorithms(True, warn_only=True)`` and deterministic
+            cuDNN for the run (restored afterwards).
+        device: `None` for ``cuda:LOCAL_RANK`` when CUDA is available, else the CPU.
+        amp: ``"auto"`` (float16 autocast with a GradScaler on CUDA, off elsewhere), ``"fp16"``
+            (CUDA only), ``"bf16"`` (any device, no scaler) or ``"off"``.
+        grad_clip: clip each phase's gradient to this global L2 norm; `None` for no clipping.
+        checkpoint_every: also checkpoint every this many steps (0: at epoch ends only).
+        keep_step_checkpoints: keep ``step_XXXXXXXX.pt`` next to ``latest.pt`` at every checkpoint.
+        log_every: a ``log.csv`` row (means over the interval) every this many steps.
+        progress: show a tqdm bar (rank 0 only).
+        tensorboard: also log to TensorBoard in ``run_dir/tensorboard`` (needs the `tensorboard` package).
+        on_nan: a non-finite loss (or gradient norm): ``"skip"`` the optimiser step with a warning,
+            or ``"stop"``: save a checkpoint and raise `RuntimeError`.
+        find_unused_parameters: passed to DDP; `None` means `True` for recipes with several phases
+            (each phase leaves the other's networks out of its graph), `False` otherwise.
+        drop_last: drop the last incomplete batch of each epoch (Monodepth2 does).
+        eval_min_depth: validation ground-truth floor (protocol: 1e-3).
+        eval_max_depth: validation depth cap (150 mm for SCARED).
+        dist_timeout_minutes: timeout of collectives (rank 0 validates while the others wait).
+    """
+
+    run_dir: str = "runs/train"
+    epochs: int | None = None
+    batch_size: int | None = None
+    max_steps: int | None = None
+    num_workers: int = 2
+    seed: int = 0
+    deterministic: bool = False
+    device: str | None = None
+    amp: str = "auto"
+    grad_clip: float | None = None
+    checkpoint_every: int = 0
+    keep_step_checkpoints: bool = False
+    log_every: int = 10
+    progress: bool = True
+    tensorboard: bool = False
+    on_nan: str = "skip"
+    find_unused_parameters: bool | None = None
+    drop_last: bool = True
+    eval_min_depth: float = 1e-3
+    eval_max_depth: float = 150.0
+    dist_timeout_minutes: float = 60.0
+
+    def __post_init__(self) -> None:
+        if self.amp not in _AMP_CHOICES:
+            raise ValueError(f"amp: expected one of {_AMP_CHOICES}, got {self.amp!r}")
+        if self.on_nan not in _NAN_CHOICES:
+            raise ValueError(f"on_nan: expected one of {_NAN_CHOICES}, got {self.on_nan!r}")
+        for name in ("epochs", "batch_size", "max_steps"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name}: expected a positive int or None, got {value!r}")
+        if self.log_every < 1:
+            raise ValueError(f"log_every: expected >= 1, got {self.log_every!r}")
+        if self.checkpoint_every < 0 or self.num_workers < 0:
+            raise ValueError("checkpoint_every and num_workers: expected >= 0")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(f"grad_clip: expected a positive norm or None, got {self.grad_clip!r}")
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What a call of :meth:`Trainer.fit` did.
+
+    Attributes:
+        global_step: steps done in total (across resumes).
+        epochs: epochs completed.
+        last_losses: the last step's loss terms, ``{phase: {term: value}}``.
+        interrupted: stopped early by SIGTERM / Ctrl-C (a checkpoint was saved).
+        stop_reason: ``"completed"``, ``"max_steps"`` or the signal name (``"SIGTERM"``, ``"SIGINT"``).
+        skipped_steps: optimiser steps skipped for a non-finite loss or gradient (across resumes).
+        val_metrics: the last validation's metrics, or `None`.
+        checkpoint: the last checkpoint written (rank 0), or `None`.
+        run_dir: the run folder.
+    """
+
+    global_step: int
+    epochs: int
+    last_losses: dict[str, dict[str, float]]
+    interrupted: bool
+    stop_reason: str
+    skipped_steps: int
+    val_metrics: dict[str, float] | None
+    checkpoint: Path | None
+    run_dir: Path
+
+
+@dataclasses.dataclass
+class Position:
+    """Where training is: epochs completed, steps into the current epoch, steps in total, steps skipped."""
+
+    epoch: int = 0
+    step_in_epoch: int = 0
+    global_step: int = 0
+    skipped_steps: int = 0

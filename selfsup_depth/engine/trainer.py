@@ -1,0 +1,550 @@
+"""The training loop: one Adam + StepLR per recipe phase, checkpoints, exact resume, logs, torchrun/DDP.
+
+Each iteration runs the recipe's phases in order (``("main",)`` for most recipes; AF-SfMLearner
+end-to-end has ``("flow", "main")``, one optimiser step on the flow net then one on the rest, as in
+its ``trainer_end_to_end.py``). Per phase: ``recipe.train_phase(phase)``, zero the gradients, forward
+and losses (under autocast with AMP), a finite check of the total, backward, optional clipping, the
+optimiser step. Schedulers step at each epoch end, after the optimiser steps (``StepLR(10, 0.1)`` by
+default, from the recipe config).
+
+The loop is plain PyTorch on purpose: read :meth:`Trainer._train_step` and :meth:`Trainer._run`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset
+from tqdm.auto import tqdm
+
+from selfsup_depth.checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
+from selfsup_depth.config import config_to_dict
+from selfsup_depth.engine.distributed import (
+    DistributedContext,
+    ResumableSampler,
+    any_rank,
+    every_rank,
+    init_distributed,
+    shutdown,
+)
+from selfsup_depth.engine.interrupts import StopRequest
+from selfsup_depth.engine.logs import CsvLog, open_tensorboard
+from selfsup_depth.engine.seeding import epoch_seed, seed_everything, seed_worker
+from selfsup_depth.engine.settings import Position, TrainerConfig, TrainResult
+from selfsup_depth.engine.validation import evaluate_depth, move_to_device
+
+__all__ = ["Trainer", "train"]
+
+logger = logging.getLogger(__name__)
+
+
+def _grad_norm(parameters: list[nn.Parameter]) -> torch.Tensor:
+    grads = [p.grad.detach() for p in parameters if p.grad is not None]
+    if not grads:
+        return torch.zeros(())
+    return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.float()) for g in grads]))
+
+
+class Trainer:
+    """Trains a `Recipe` on a dataset of sample dicts; see the module docstring for the loop.
+
+    Args:
+        recipe: the recipe (an `nn.Module` with ``name``, ``phases``, ``forward(batch, phase)``,
+            ``losses(batch, outputs, phase)``, ``phase_parameters(phase)``, ``learning_rate(phase)``,
+            ``train_phase(phase)``, ``predict_depth(images)`` and ``config_dict()``).
+        train_dataset: map-style dataset of sample dicts (`selfsup_depth.data`).
+        config: engine settings (default `TrainerConfig()`).
+        val_dataset: optional dataset with ``depth_gt``: the depth protocol runs at each epoch end.
+        collate_fn: DataLoader collate function (default `torch.utils.data.default_collate`).
+
+    After :meth:`fit` starts, ``optimizers``, ``schedulers`` and ``scalers`` hold one entry per phase.
+    """
+
+    def __init__(
+        self,
+        recipe: nn.Module,
+        train_dataset: Dataset,
+        config: TrainerConfig | None = None,
+        *,
+        val_dataset: Dataset | None = None,
+        collate_fn: Callable[[list[Any]], Any] | None = None,
+    ) -> None:
+        for attribute in ("phases", "losses", "phase_parameters", "train_phase", "predict_depth", "config_dict"):
+            if not hasattr(recipe, attribute):
+                raise TypeError(
+                    f"recipe: expected a selfsup_depth Recipe, {type(recipe).__name__} has no {attribute!r}"
+                )
+        if not recipe.phases:
+            raise ValueError("recipe.phases: expected at least one phase")
+        if not getattr(recipe, "name", ""):
+            raise ValueError(f"recipe: {type(recipe).__name__}.name is empty (checkpoints record it)")
+        self.recipe = recipe
+        self.train_dataset = train_dataset
+        self.val_dataset = val_dataset
+        self.config = config or TrainerConfig()
+        self.collate_fn = collate_fn
+        self.run_dir = Path(self.config.run_dir)
+        self.optimizers: dict[str, torch.optim.Optimizer] = {}
+        self.schedulers: dict[str, torch.optim.lr_scheduler.LRScheduler] = {}
+        self.scalers: dict[str, torch.amp.GradScaler] = {}
+
+    # -- set-up -------------------------------------------------------------------------------------
+
+    def _amp_dtype(self, device: torch.device) -> torch.dtype | None:
+        amp = self.config.amp
+        if amp == "fp16" and device.type != "cuda":
+            raise ValueError(f"amp='fp16' needs a CUDA device, the run is on {device} (use 'bf16' or 'off')")
+        if amp == "fp16" or (amp == "auto" and device.type == "cuda"):
+            return torch.float16
+        return torch.bfloat16 if amp == "bf16" else None
+
+    def _build_optimisers(self, device: torch.device) -> None:
+        recipe, recipe_config = self.recipe, self.recipe.config
+        self.phase_params: dict[str, list[nn.Parameter]] = {}
+        for phase in recipe.phases:
+            params = list(recipe.phase_parameters(phase))
+            if not params:
+                raise ValueError(f"recipe.phase_parameters({phase!r}) is empty: nothing to train in that phase")
+            self.phase_params[phase] = params
+            optimiser = torch.optim.Adam(params, lr=recipe.learning_rate(phase))
+            self.optimizers[phase] = optimiser
+            self.schedulers[phase] = torch.optim.lr_scheduler.StepLR(
+                optimiser, step_size=recipe_config.scheduler_step_size, gamma=recipe_config.scheduler_gamma
+            )
+            self.scalers[phase] = torch.amp.GradScaler(device.type, enabled=self.amp_dtype == torch.float16)
+
+    def _wrap(self, context: DistributedContext) -> nn.Module:
+        if not context.distributed:
+            return self.recipe
+        # DDP registers the parameters that require grad when it is built: make every trained one do so
+        # now, even if the recipe's current phase froze it, so that each phase's gradients are reduced.
+        for params in self.phase_params.values():
+            for param in params:
+                param.requires_grad_(True)
+        find_unused = self.config.find_unused_parameters
+        if find_unused is None:
+            find_unused = len(self.recipe.phases) > 1
+        device_ids = [context.device.index] if context.device.type == "cuda" else None
+        return DistributedDataParallel(self.recipe, device_ids=device_ids, find_unused_parameters=find_unused)
+
+    def _make_loader(self, dataset: Dataset, sampler: Any, batch_size: int, drop_last: bool) -> DataLoader:
+        return DataLoader(
+            dataset,
+            batch_size=batch_size,
+            sampler=sampler,
+            shuffle=False,
+            num_workers=self.config.num_workers,
+            collate_fn=self.collate_fn,
+            pin_memory=self.context.device.type == "cuda",
+            drop_last=drop_last,
+            worker_init_fn=seed_worker,
+            generator=torch.Generator(),
+        )
+
+    # -- checkpoints --------------------------------------------------------------------------------
+
+    def _checkpoint_state(self, position: Position) -> dict[str, Any]:
+        rng = capture_rng_state()
+        rng_states = [rng]
+        if self.context.distributed:
+            rng_states = [None] * self.context.world_size
+            dist.all_gather_object(rng_states, rng)
+        return {
+            "recipe": self.recipe.name,
+            "config": config_to_dict(self.recipe.config_dict()),
+            "trainer_config": config_to_dict(self.config),
+            "phases": list(self.recipe.phases),
+            "model": self.recipe.state_dict(),
+            "optimizers": {phase: opt.state_dict() for phase, opt in self.optimizers.items()},
+            "schedulers": {phase: sched.state_dict() for phase, sched in self.schedulers.items()},
+            "scalers": {phase: scaler.state_dict() for phase, scaler in self.scalers.items()},
+            "rng": rng_states,
+            "epoch": position.epoch,
+            "step_in_epoch": position.step_in_epoch,
+            "global_step": position.global_step,
+            "skipped_steps": position.skipped_steps,
+            "world_size": self.context.world_size,
+            "batch_size": self.batch_size,
+        }
+
+    def _save(self, position: Position) -> Path | None:
+        """Save a checkpoint (a collective under DDP: every rank calls it, rank 0 writes)."""
+        state = self._checkpoint_state(position)
+        if not self.context.is_main:
+            return None
+        folder = self.run_dir / "checkpoints"
+        path = save_checkpoint(state, folder / "latest.pt")
+        if self.config.keep_step_checkpoints:
+            save_checkpoint(state, folder / f"step_{position.global_step:08d}.pt")
+        logger.info("checkpoint saved: %s (step %d, epoch %d)", path, position.global_step, position.epoch)
+        self.last_checkpoint = path
+        return path
+
+    def _load(self, path: str | os.PathLike) -> Position:
+        state = load_checkpoint(path, recipe=self.recipe.name)
+        if list(state["phases"]) != list(self.recipe.phases):
+            raise ValueError(
+                f"checkpoint {str(path)!r} has phases {state['phases']}, the recipe {list(self.recipe.phases)}"
+            )
+        stored, current = state["config"], config_to_dict(self.recipe.config_dict())
+        changed = sorted(key for key in set(stored) | set(current) if stored.get(key) != current.get(key))
+        if changed:
+            logger.warning("resuming %s with a changed recipe config: %s", path, ", ".join(changed))
+        self.recipe.load_state_dict(state["model"])
+        for phase in self.recipe.phases:
+            self.optimizers[phase].load_state_dict(state["optimizers"][phase])
+            self.schedulers[phase].load_state_dict(state["schedulers"][phase])
+            if self.scalers[phase].is_enabled() and state["scalers"][phase]:
+                self.scalers[phase].load_state_dict(state["scalers"][phase])
+        if state["world_size"] != self.context.world_size or state["batch_size"] != self.batch_size:
+            logger.warning(
+                "checkpoint %s was written with %d processes x batch %d, this run has %d x %d: the rest of the "
+                "interrupted epoch does not see exactly the samples the original run would have",
+                path, state["world_size"], state["batch_size"], self.context.world_size, self.batch_size,
+            )  # fmt: skip
+        rng_states = state["rng"]
+        if len(rng_states) == self.context.world_size:
+            restore_rng_state(rng_states[self.context.rank])
+        else:
+            seed_everything(self.config.seed + self.context.rank + state["global_step"])
+        logger.info("resumed from %s: epoch %d, step %d", path, state["epoch"], state["global_step"])
+        return Position(state["epoch"], state["step_in_epoch"], state["global_step"], state["skipped_steps"])
+
+    # -- one step -----------------------------------------------------------------------------------
+
+    def _non_finite(self, what: str, phase: str, position: Position) -> None:
+        where = f"non-finite {what} in phase {phase!r} at step {position.global_step + 1} (epoch {position.epoch})"
+        if self.config.on_nan == "stop":
+            path = self._save(position)
+            saved = f"; the state before this step is saved in {path}" if path else ""
+            raise RuntimeError(f"{where}: training stopped (on_nan='stop'){saved}")
+        logger.warning("%s: optimiser step skipped (on_nan='skip')", where)
+        position.skipped_steps += 1
+
+    def _train_step(self, batch: dict[str, Any], position: Position) -> dict[str, dict[str, torch.Tensor]]:
+        """One iteration: every phase's forward, losses, finite check, backward and optimiser step."""
+        recipe, device = self.recipe, self.context.device
+        terms_per_phase: dict[str, dict[str, torch.Tensor]] = {}
+        for phase in recipe.phases:
+            optimiser, scaler, params = self.optimizers[phase], self.scalers[phase], self.phase_params[phase]
+            recipe.train_phase(phase)
+            recipe.zero_grad(set_to_none=True)  # also clears gradients another phase left on shared nets
+            autocast = (
+                torch.autocast(device.type, dtype=self.amp_dtype)
+                if self.amp_dtype is not None
+                else contextlib.nullcontext()
+            )
+            with autocast:
+                outputs = self.model(batch, phase)
+                terms = recipe.losses(batch, outputs, phase)
+            if "total" not in terms:
+                raise ValueError(f"recipe.losses(..., {phase!r}) returned no 'total' term (got {sorted(terms)})")
+            total = terms["total"]
+            if total.numel() != 1:
+                raise ValueError(f"recipe.losses(..., {phase!r})['total']: expected a scalar, got {tuple(total.shape)}")
+            if not every_rank(bool(torch.isfinite(total).all()), self.context):
+                self._non_finite("loss", phase, position)
+                continue
+            scaler.scale(total).backward()
+            if scaler.is_enabled():
+                scaler.unscale_(optimiser)
+            grad_norm = _grad_norm(params)
+            # The gradients are all-reduced by now, so every rank takes the same branch.
+            if not scaler.is_enabled() and not torch.isfinite(grad_norm):
+                self._non_finite("gradient norm", phase, position)
+                continue
+            if self.config.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(params, self.config.grad_clip)
+            scaler.step(optimiser)  # skips the step itself when fp16 gradients overflowed
+            scaler.update()
+            terms_per_phase[phase] = {
+                key: torch.as_tensor(value).detach().float().mean() for key, value in terms.items()
+            }
+            terms_per_phase[phase]["grad_norm"] = grad_norm.detach()
+        return terms_per_phase
+
+    # -- logging and validation -----------------------------------------------------------------------
+
+    def _log_row(self, position: Position, interval: _Interval) -> dict[str, float]:
+        elapsed = time.perf_counter() - interval.start
+        row: dict[str, Any] = {
+            "step": position.global_step,
+            "epoch": position.epoch,
+            "step_in_epoch": position.step_in_epoch,
+            **interval.means(),
+        }
+        for phase, scheduler in self.schedulers.items():
+            row[f"lr/{phase}"] = scheduler.get_last_lr()[0]
+        row["time_per_step"] = elapsed / max(interval.steps, 1)
+        images = self.batch_size * self.context.world_size * interval.steps
+        row["images_per_second"] = images / elapsed if elapsed > 0 else 0.0
+        row["skipped_steps"] = position.skipped_steps
+        self.csv_log.write(row)
+        if self.tensorboard is not None:
+            for key, value in row.items():
+                if key not in ("step", "epoch", "step_in_epoch"):
+                    self.tensorboard.add_scalar(f"train/{key}", value, position.global_step)
+        return row
+
+    def _validate(self, position: Position) -> dict[str, float] | None:
+        """Depth protocol on the validation data (rank 0; the others wait at a barrier)."""
+        metrics = None
+        if self.context.is_main and self.val_loader is not None:
+            try:
+                metrics = evaluate_depth(
+                    self.recipe,
+                    (move_to_device(batch, self.context.device) for batch in self.val_loader),
+                    device=self.context.device,
+                    min_depth=self.config.eval_min_depth,
+                    max_depth=self.config.eval_max_depth,
+                )
+            except ValueError as err:
+                logger.warning("validation after epoch %d failed: %s", position.epoch, err)
+            if metrics is not None:
+                logger.info(
+                    "validation after epoch %d: %s",
+                    position.epoch,
+                    ", ".join(f"{k} {v:.4f}" for k, v in metrics.items() if isinstance(v, float)),
+                )
+                self.val_log.write({"step": position.global_step, "epoch": position.epoch, **metrics})
+                if self.tensorboard is not None:
+                    for key, value in metrics.items():
+                        self.tensorboard.add_scalar(f"val/{key}", value, position.global_step)
+        if self.context.distributed:
+            dist.barrier()
+        return metrics
+
+    def _make_val_loader(self) -> DataLoader | None:
+        if self.val_dataset is None or not self.context.is_main:
+            return None
+        if "depth_gt" not in self.val_dataset[0]:
+            logger.warning("the validation data has no 'depth_gt': validation is off")
+            return None
+        return self._make_loader(self.val_dataset, None, self.batch_size, drop_last=False)
+
+    # -- the loop -----------------------------------------------------------------------------------
+
+    def fit(self, resume: str | os.PathLike | None = None) -> TrainResult:
+        """Train until the epochs, `max_steps` or a stop signal; returns a :class:`TrainResult`.
+
+        Args:
+            resume: a checkpoint to continue from exactly (weights, optimisers, schedulers, scalers,
+                RNG states and the position in the epoch), or ``"auto"`` for ``run_dir/checkpoints/latest.pt``
+                when it exists (a fresh start otherwise).
+
+        Raises:
+            RuntimeError: a non-finite loss with ``on_nan="stop"`` (after saving a checkpoint).
+            ValueError: a checkpoint of another recipe, an unreadable checkpoint, bad settings.
+            ImportError: ``tensorboard=True`` without the `tensorboard` package.
+        """
+        deterministic = (
+            torch.are_deterministic_algorithms_enabled(),
+            torch.is_deterministic_algorithms_warn_only_enabled(),
+        )
+        cudnn = (torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark)
+        self.context = init_distributed(self.config.device, timeout_minutes=self.config.dist_timeout_minutes)
+        self.tensorboard = None
+        try:
+            if self.config.deterministic:
+                if self.context.device.type == "cuda":
+                    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+                torch.use_deterministic_algorithms(True, warn_only=True)
+                torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
+            with StopRequest() as stop:
+                return self._run(resume, stop)
+        finally:
+            if self.tensorboard is not None:
+                self.tensorboard.close()
+            torch.use_deterministic_algorithms(deterministic[0], warn_only=deterministic[1])
+            torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = cudnn
+            shutdown(self.context)
+
+    def _resolve_resume(self, resume: str | os.PathLike | None) -> Path | None:
+        latest = self.run_dir / "checkpoints" / "latest.pt"
+        if resume == "auto":
+            return latest if latest.is_file() else None
+        if resume is None and latest.is_file() and self.context.is_main:
+            logger.warning("%s holds a checkpoint; starting a new run replaces it and the logs", self.run_dir)
+        return None if resume is None else Path(resume)
+
+    def _run(self, resume: str | os.PathLike | None, stop: StopRequest) -> TrainResult:
+        config, recipe, context = self.config, self.recipe, self.context
+        seed_everything(config.seed + context.rank)
+        self.batch_size = config.batch_size or recipe.config.batch_size
+        epochs = config.epochs or recipe.config.epochs
+        self.amp_dtype = self._amp_dtype(context.device)
+        recipe.to(context.device)
+        self._build_optimisers(context.device)
+        resume_path = self._resolve_resume(resume)
+        position = self._load(resume_path) if resume_path is not None else Position()
+        self.model = self._wrap(context)
+        self.last_checkpoint: Path | None = None
+
+        sampler = ResumableSampler(
+            self.train_dataset, num_replicas=context.world_size, rank=context.rank, shuffle=True, seed=config.seed
+        )
+        loader = self._make_loader(self.train_dataset, sampler, self.batch_size, config.drop_last)
+        samples = sampler.num_samples
+        steps_per_epoch = samples // self.batch_size if config.drop_last else math.ceil(samples / self.batch_size)
+        if steps_per_epoch == 0:
+            raise ValueError(
+                f"train_dataset: {samples} samples per process make no full batch of {self.batch_size} "
+                "(use a smaller batch_size or drop_last=False)"
+            )
+        self.val_loader = self._make_val_loader()
+        if context.is_main:
+            keep = position.global_step if resume_path is not None else None
+            self.csv_log = CsvLog(self.run_dir / "log.csv", keep_until_step=keep)
+            self.val_log = CsvLog(self.run_dir / "val.csv", keep_until_step=keep)
+            if config.tensorboard:
+                self.tensorboard = open_tensorboard(self.run_dir / "tensorboard")
+            logger.info(
+                "training %s: %d epochs of %d steps (batch %d x %d processes) on %s, run folder %s",
+                recipe.name, epochs, steps_per_epoch, self.batch_size, context.world_size, context.device, self.run_dir,
+            )  # fmt: skip
+
+        self.last_terms: dict[str, dict[str, torch.Tensor]] = {}
+        val_metrics: dict[str, float] | None = None
+        stop_reason = "completed"
+        if config.max_steps is not None and position.global_step >= config.max_steps:
+            stop_reason = "max_steps"
+        while stop_reason == "completed" and position.epoch < epochs:
+            stop_reason = self._train_epoch(loader, sampler, position, steps_per_epoch, epochs, stop)
+            if stop_reason != "completed":
+                self._save(position)
+                break
+            for scheduler in self.schedulers.values():
+                scheduler.step()
+            position.epoch += 1
+            position.step_in_epoch = 0
+            val_metrics = self._validate(position) or val_metrics
+            self._save(position)
+            if config.max_steps is not None and position.global_step >= config.max_steps:
+                stop_reason = "max_steps"
+            elif any_rank(stop.requested, context):
+                stop_reason = stop.signal_name or "SIGTERM"
+
+        if context.is_main:
+            logger.info("training stopped (%s) at step %d, epoch %d", stop_reason, position.global_step, position.epoch)
+        return TrainResult(
+            global_step=position.global_step,
+            epochs=position.epoch,
+            last_losses={phase: {k: float(v) for k, v in terms.items()} for phase, terms in self.last_terms.items()},
+            interrupted=stop_reason.startswith("SIG"),
+            stop_reason=stop_reason,
+            skipped_steps=position.skipped_steps,
+            val_metrics=val_metrics,
+            checkpoint=self.last_checkpoint,
+            run_dir=self.run_dir,
+        )
+
+    def _train_epoch(
+        self,
+        loader: DataLoader,
+        sampler: ResumableSampler,
+        position: Position,
+        steps_per_epoch: int,
+        epochs: int,
+        stop: StopRequest,
+    ) -> str:
+        """The rest of the current epoch; returns ``"completed"``, ``"max_steps"`` or the signal name."""
+        config, context = self.config, self.context
+        sampler.set_epoch(position.epoch)
+        sampler.set_start(position.step_in_epoch * self.batch_size)  # skip what a resumed epoch already saw
+        loader.generator.manual_seed(epoch_seed(config.seed, position.epoch, context.rank))
+        bar = tqdm(
+            total=steps_per_epoch,
+            initial=position.step_in_epoch,
+            desc=f"epoch {position.epoch + 1}/{epochs}",
+            disable=not (config.progress and context.is_main),
+            dynamic_ncols=True,
+        )
+        interval = _Interval()
+        stop_reason = "completed"
+        for batch in loader:
+            batch = move_to_device(batch, context.device, non_blocking=True)
+            terms = self._train_step(batch, position)
+            self.last_terms = terms or self.last_terms
+            position.step_in_epoch += 1
+            position.global_step += 1
+            interval.add(terms)
+            bar.update(1)
+            end_of_epoch = position.step_in_epoch >= steps_per_epoch
+            signalled = any_rank(stop.requested, context)
+            at_limit = config.max_steps is not None and position.global_step >= config.max_steps
+            on_schedule = position.global_step % config.log_every == 0 or end_of_epoch
+            if context.is_main and (on_schedule or signalled or at_limit):
+                row = self._log_row(position, interval)
+                bar.set_postfix({k: f"{v:.4g}" for k, v in row.items() if k.endswith("/total")}, refresh=False)
+            if on_schedule:
+                interval = _Interval()
+            if signalled:
+                stop_reason = stop.signal_name or "SIGTERM"
+                if context.is_main:
+                    logger.warning("%s received: saving a checkpoint and stopping", stop_reason)
+                break
+            if end_of_epoch:
+                break
+            if at_limit:
+                stop_reason = "max_steps"
+                break
+            if config.checkpoint_every and position.global_step % config.checkpoint_every == 0:
+                self._save(position)
+        bar.close()
+        return stop_reason
+
+
+class _Interval:
+    """The logged terms summed since the last log row (tensors: one device sync per row), and the time taken."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.counts: dict[str, int] = {}
+        self.steps = 0
+        self.start = time.perf_counter()
+
+    def add(self, terms: dict[str, dict[str, torch.Tensor]]) -> None:
+        self.steps += 1
+        for phase, values in terms.items():
+            for key, value in values.items():
+                name = f"{phase}/{key}"
+                self.sums[name] = self.sums[name] + value if name in self.sums else value
+                self.counts[name] = self.counts.get(name, 0) + 1
+
+    def means(self) -> dict[str, float]:
+        return {name: float(total) / self.counts[name] for name, total in self.sums.items()}
+
+
+def train(
+    recipe: nn.Module,
+    train_dataset: Dataset,
+    config: TrainerConfig | None = None,
+    *,
+    val_dataset: Dataset | None = None,
+    resume: str | os.PathLike | None = None,
+    **settings: Any,
+) -> TrainResult:
+    """Train `recipe` in one call: ``Trainer(recipe, train_dataset, config, val_dataset=...).fit(resume)``.
+
+    Args:
+        recipe: the recipe to train.
+        train_dataset: the training samples.
+        config: engine settings; keyword `settings` (any `TrainerConfig` field) replace its values.
+        val_dataset: optional validation samples with ground-truth depth.
+        resume: a checkpoint to continue from, or ``"auto"``.
+        **settings: `TrainerConfig` fields, e.g. ``run_dir="runs/a", epochs=2, max_steps=100``.
+    """
+    config = dataclasses.replace(config or TrainerConfig(), **settings)
+    return Trainer(recipe, train_dataset, config, val_dataset=val_dataset).fit(resume)

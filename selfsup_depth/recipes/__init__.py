@@ -1,0 +1,89 @@
+"""Training recipes assembled from the building blocks: Monodepth2, AF-SfMLearner and M-DASS.
+
+`create_recipe(name, preset=None, overrides=None)` builds a recipe from its published defaults,
+a named preset (M-DASS: Table 2's IDs "1"-"6") and explicit overrides, checking every key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from typing import Any
+
+from selfsup_depth.recipes.af_sfmlearner import AFSfMLearner, AFSfMLearnerConfig
+from selfsup_depth.recipes.base import Recipe, RecipeConfig
+from selfsup_depth.recipes.mdass import MDASS, PRESETS, MDASSConfig
+from selfsup_depth.recipes.monodepth2 import Monodepth2, Monodepth2Config
+
+__all__ = [
+    "MDASS",
+    "PRESETS",
+    "RECIPES",
+    "AFSfMLearner",
+    "AFSfMLearnerConfig",
+    "MDASSConfig",
+    "Monodepth2",
+    "Monodepth2Config",
+    "Recipe",
+    "RecipeConfig",
+    "create_recipe",
+    "resolve_config",
+]
+
+RECIPES: dict[str, type[Recipe]] = {"monodepth2": Monodepth2, "af_sfmlearner": AFSfMLearner, "mdass": MDASS}
+"""Recipe classes by name."""
+
+def _lookup(name: str, choices: dict[str, Any], what: str) -> Any:
+    if name not in choices:
+        close = difflib.get_close_matches(name, list(choices), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"{what}: expected one of {sorted(choices)}, got {name!r}{hint}")
+    return choices[name]
+
+
+def resolve_config(name: str, preset: str | None = None, overrides: dict[str, Any] | None = None) -> RecipeConfig:
+    """The config of recipe `name`: published defaults, then `preset`, then `overrides`.
+
+    Raises:
+        ValueError: an unknown recipe, preset or config key (the message lists the valid ones).
+
+    Examples:
+        >>> resolve_config("mdass", preset="5").nmf_k
+        3
+        >>> resolve_config("af_sfmlearner", overrides={"epochs": 2}).epochs
+        2
+    """
+    recipe_class = _lookup(name, RECIPES, "recipe")
+    values: dict[str, Any] = {}
+    if preset is not None:
+        values.update(_lookup(str(preset), getattr(recipe_class, "presets", {}), f"preset of {name}"))
+    values.update(overrides or {})
+    fields = {f.name for f in dataclasses.fields(recipe_class.config_class)}
+    for key in values:
+        _lookup(key, dict.fromkeys(fields), f"config key of {name}")
+    return recipe_class.config_class(**values)
+
+
+def create_recipe(
+    name: str,
+    config: RecipeConfig | None = None,
+    *,
+    preset: str | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> Recipe:
+    """Build recipe `name` from a resolved `config`, or from its defaults, a preset and overrides.
+
+    Examples:
+        >>> create_recipe("monodepth2", overrides={"height": 64, "width": 64}).name
+        'monodepth2'
+    """
+    recipe_class = _lookup(name, RECIPES, "recipe")
+    if config is None:
+        config = resolve_config(name, preset, overrides)
+    elif preset is not None or overrides:
+        raise ValueError("config: pass either a resolved config or preset/overrides, not both")
+    if not isinstance(config, recipe_class.config_class):
+        raise TypeError(
+            f"config: expected a {recipe_class.config_class.__name__} for recipe {name!r}, got {type(config).__name__}"
+        )
+    return recipe_class(config)
