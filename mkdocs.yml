@@ -33,6 +33,12 @@ nav:
   - Home: index.md
   - Conventions: conventions.md
   - Paper to code: paper_to_code.md
+  - Recipes:
+      - Monodepth2: recipes/monodepth2.md
+      - AF-SfMLearner: recipes/af_sfmlearner.md
+      - M-DASS: recipes/mdass.md
+  - Guides:
+      - Training: guides/training.md
   - API:
       - Geometry: api/geometry.md
       - Warping (Eq. 1): api/warp.md
