@@ -6,6 +6,8 @@ import argparse
 import sys
 
 from selfsup_depth import __version__
+from selfsup_depth.cli_render import add_render_parser
+from selfsup_depth.cli_train import add_evaluate_parser, add_train_parser
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -15,7 +17,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Self-supervised monocular depth for endoscopy: training, evaluation and tools.",
     )
     parser.add_argument("--version", action="version", version=f"selfsup-depth {__version__}")
-    parser.add_subparsers(dest="command", metavar="COMMAND")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    add_train_parser(subparsers)
+    add_evaluate_parser(subparsers)
+    add_render_parser(subparsers)
     return parser
 
 
@@ -26,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    return 0
+    return int(args.func(args))
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 
@@ -23,3 +25,8 @@ def make_K(fx: float, fy: float, cx: float, cy: float, batch: int = 1, dtype=tor
     """Pixel intrinsics `(batch, 3, 3)`."""
     K = torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=dtype)
     return K.expand(batch, 3, 3).contiguous()
+
+
+# One intra-op thread: the tensors in tests are small, and on a shared 2-core machine a second
+# thread competing with another process makes every convolution many times slower.
+torch.set_num_threads(int(os.environ.get("SELFSUP_DEPTH_TEST_THREADS", "1")))

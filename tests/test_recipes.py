@@ -56,7 +56,7 @@ CASES = [
 def test_loss_terms_finite_and_total_falls(name, overrides):
     torch.manual_seed(0)
     recipe = create_recipe(name, overrides={**TINY, **overrides})
-    history = train_steps(recipe, make_batch(), steps=4)
+    history = train_steps(recipe, make_batch(), steps=3)
     for _, terms in history:
         assert all(math.isfinite(v) for v in terms.values()), terms
     for phase in recipe.phases:

@@ -12,6 +12,7 @@ from selfsup_depth.data.endoscopy import (
     read_servct_calibration,
     servct_valid_mask,
 )
+from selfsup_depth.data.factory import DATASETS, SyntheticTrainingDataset, create_dataset
 from selfsup_depth.data.scared import SCARED_K_NORM, SCAREDDataset, read_scared_depth, read_scared_pose
 from selfsup_depth.data.sfm_clip import SfMClip, SfMClipDataset, find_sfm_clip
 from selfsup_depth.data.splits import SplitLine, parse_split_lines, read_split_file
@@ -19,6 +20,7 @@ from selfsup_depth.data.splits import SplitLine, parse_split_lines, read_split_f
 __all__ = [
     "C3VD_EVAL_CROP",
     "C3VD_PINHOLE_K",
+    "DATASETS",
     "HAMLYN_RECTIFIED01_K",
     "SCARED_K_NORM",
     "C3VDDataset",
@@ -30,6 +32,8 @@ __all__ = [
     "SfMClip",
     "SfMClipDataset",
     "SplitLine",
+    "SyntheticTrainingDataset",
+    "create_dataset",
     "find_sfm_clip",
     "parse_split_lines",
     "read_scared_depth",
