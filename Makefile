@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test lint bench docs clean
+.PHONY: setup demo demo-warp test lint bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -19,9 +19,13 @@ $(STAMP): pyproject.toml | $(PY)
 setup: $(STAMP)
 
 demo: setup
+	$(PY) examples/mdass_scared.py
+
+demo-warp: setup
 	$(PY) examples/warp_demo.py
 
 test: setup
+	$(VENV)/bin/ruff check selfsup_depth tests bench examples
 	$(PY) -m pytest -q
 	$(VENV)/bin/mkdocs build --strict --quiet --site-dir $(VENV)/site
 
