@@ -56,11 +56,22 @@ CASES = [
 def test_loss_terms_finite_and_total_falls(name, overrides):
     torch.manual_seed(0)
     recipe = create_recipe(name, overrides={**TINY, **overrides})
-    history = train_steps(recipe, make_batch(), steps=3)
+    batch = make_batch()
+    history = train_steps(recipe, batch, steps=2)
     for _, terms in history:
         assert all(math.isfinite(v) for v in terms.values()), terms
+    # Each phase's own steps lower its own total (in a two-phase recipe the other phase moves the
+    # flow phase's target, the calibrated image, so the two are stepped apart here).
     for phase in recipe.phases:
-        totals = [t["total"] for p, t in history if p == phase]
+        optimizer = torch.optim.Adam(recipe.phase_parameters(phase), lr=1e-4)
+        totals = []
+        for _ in range(4):
+            recipe.train_phase(phase)
+            total = recipe.losses(batch, recipe(batch, phase), phase)["total"]
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            optimizer.step()
+            totals.append(total.item())
         assert totals[-1] < totals[0], f"{name} {phase}: total did not fall: {totals}"
 
 

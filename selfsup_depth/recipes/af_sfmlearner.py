@@ -106,17 +106,20 @@ class AFSfMLearner(Monodepth2):
         names = list(self.networks.keys())
         return [n for n in names if n != "position"]
 
+    def frozen_networks(self) -> set[str]:
+        """Networks no phase trains: PositionNet in stage two."""
+        return {"position"} if self.config.stage == "stage_two" else set()
+
     def phase_parameters(self, phase: str) -> list[nn.Parameter]:
-        return [p for n in self.phase_networks(phase) for p in self.networks[n].parameters() if p.requires_grad]
+        frozen = self.frozen_networks()
+        return [p for n in self.phase_networks(phase) if n not in frozen for p in self.networks[n].parameters()]
 
     def learning_rate(self, phase: str) -> float:
         return self.config.flow_learning_rate if phase == "flow" else self.config.learning_rate
 
     def train_phase(self, phase: str) -> None:
         """Train the phase's networks; the others run in eval mode without gradients."""
-        trainable = set(self.phase_networks(phase))
-        if self.config.stage == "stage_two":
-            trainable.discard("position")
+        trainable = set(self.phase_networks(phase)) - self.frozen_networks()
         for name, network in self.networks.items():
             network.train(name in trainable)
             network.requires_grad_(name in trainable)

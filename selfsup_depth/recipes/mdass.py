@@ -109,13 +109,9 @@ class MDASS(AFSfMLearner):
                 k=config.nmf_k, method=config.nmf_method, iters=config.nmf_iters, temperature=config.nmf_temperature
             )
 
-    def phase_networks(self, phase: str) -> list[str]:
-        return [n for n in super().phase_networks(phase) if n != "vgg"]
-
-    def train_phase(self, phase: str) -> None:
-        super().train_phase(phase)
-        if "vgg" in self.networks:
-            self.networks["vgg"].eval().requires_grad_(False)
+    def frozen_networks(self) -> set[str]:
+        """The AF frozen networks, plus the VGG feature extractor (always frozen, in eval mode)."""
+        return super().frozen_networks() | {"vgg"}
 
     # -- the two branches ----------------------------------------------------------------------------
 

@@ -150,7 +150,7 @@ class Monodepth2(Recipe):
         return terms
 
     def phase_parameters(self, phase: str) -> list[nn.Parameter]:
-        return [p for p in self.networks.parameters() if p.requires_grad]
+        return list(self.networks.parameters())
 
     @torch.no_grad()
     def predict_depth(self, images: torch.Tensor) -> torch.Tensor:
