@@ -49,4 +49,5 @@ nav:
       - Networks: api/networks.md
   - Data:
       - Datasets: data/datasets.md
+      - Synthetic lumen: data/synthetic.md
   - Benchmarks: benchmarks.md

@@ -23,11 +23,12 @@ What is modelled (all lengths in **mm**):
   smooth rotation jitter, always inside the lumen.
 
 The surface is the zero level set of `f(p) = R(z) - |p_xy - c(z)|` (minus the polyp bumps), with
-`R` and `c` tabulated every 0.1 mm of z and linearly interpolated. Rays are sphere traced with step
-`f / L`, where `L` bounds `|grad f|` over a window of z (two windows: a short one that allows big
-steps between folds, a long one for big steps down the lumen), which never steps through a surface;
-the first sign change is then refined by Illinois false position to ~1e-4 mm. Depth is the z
-coordinate in the camera frame (not the ray length).
+`R` and `c` tabulated every 0.1 mm of z and linearly interpolated. Cones over pixel tiles are marched
+first through the open lumen; then each ray is sphere traced with steps `f / lambda`, `lambda` a
+bound of `|df/dt|` along that ray over a z-window, which never steps through a surface (the smallest
+step is half a pixel's footprint); the crossing is refined by false position to ~1e-4 mm (see
+:mod:`selfsup_depth.data.synthetic_scene`). Depth is the z coordinate in the camera frame (not the
+ray length).
 
 Conventions follow the library's: images `(N, 3, H, W)` in [0, 1], depth `(N, 1, H, W)` in mm, `K`
 `(3, 3)` in pixels of the rendered images, poses `T_cam_from_world` `(N, 4, 4)` (float64, mm) and
@@ -184,7 +185,7 @@ class LumenScene:
             raise ValueError(f"frame: expected an index < num_frames = {self.num_frames}, got {frame}")
         height, width = _check_size((height, width), "height, width")
         device = torch.device(device)
-        with torch.inference_mode():
+        with torch.no_grad():  # not inference_mode: the outputs may feed a network being trained
             return _render(self, frame, height, width, device)
 
 

@@ -10,6 +10,17 @@ positive inside. `R` (radius with the folds carved in) and `c` (centreline with 
 offsets) are tabulated every `TABLE_STEP_MM` of z and interpolated linearly, so the traced surface is
 exactly that interpolated surface, the same in every frame. Both ends of the table close the tube
 (the radius falls below zero), so every ray hits something.
+
+The tracer (:meth:`LumenGeometry.trace`):
+
+1. cones over pixel tiles (8x8, then 4x4) advance while a free ball around their axis point (radius
+   `f / L`, `L` bounding `|grad f|` over a z-window) contains their cross-section; each ray starts
+   where its cone stopped;
+2. each ray steps `f / lambda`, where `lambda = |d_xy| + |d_z| S(z)` bounds `|df/dt|` along the ray
+   (`S` bounds `|R'| + |c'|` over the window; the polyps add their gradient bound), so no step
+   crosses the surface, until a step of half a pixel footprint does; finished rays freeze and are
+   dropped in batches;
+3. false position on the last bracket gives the distance to ~1e-4 mm.
 """
 
 from __future__ import annotations
@@ -31,13 +42,14 @@ TABLE_STEP_MM = 0.1
 _VIEW_RANGE_MM = 220.0  # the tube is modelled this far beyond the last camera
 _BEHIND_MM = 60.0  # and this far behind the first one
 _END_RAMP_MM = 40.0  # length of the closing caps at both ends
-_WINDOWS_MM = (3.0,)  # the z-windows (half widths) of the Lipschitz tables
+_WINDOW_MM = 3.0  # half width of the z-windows of the Lipschitz bounds; no step is longer
 _MAX_ITERS = 160
 _STRAGGLER_ITERS = 40
 _GROWTH_RATE = 8.0  # after that, the minimum step grows by one footprint every so many steps
 _CONE_ITERS = (16, 6)  # steps of the first cone level, of the next ones
 _REFINE_ITERS = 2
-_MIN_STEP_PIXELS = 0.25  # the smallest step, in pixel footprints
+_MIN_STEP_PIXELS = 0.5  # the smallest step, in pixel footprints
+_CHECK_EVERY = 2  # count the live rays every so many steps
 _COMPACT_BELOW = 0.7  # drop the finished rays when fewer than this share of the active ones are left
 
 
@@ -176,20 +188,26 @@ class LumenGeometry:
         values = torch.cat([self.centre, radius[:, None]], dim=1)
         derivs = torch.gradient(values, spacing=self.step, dim=0)[0]
         diff = torch.cat([values[1:] - values[:-1], torch.zeros_like(values[:1])])
-        # |grad f| <= sqrt(1 + (|R'| + |c'|)^2) on a segment, plus the polyps' bumps (<= 1.54 h / r).
+        # On a segment |df/dz| <= S = |R'| + |c'| and |grad_xy f| = 1; the polyps' bumps add at most
+        # P = 1.54 h / r in any direction. Hence |grad f| <= sqrt(1 + S^2) + P (isotropic, for the
+        # cones) and, along a unit ray d, |df/dt| <= |d_xy| (1 + P) + |d_z| (S + P) (directional).
         slope = (diff[:, 2].abs() + torch.linalg.vector_norm(diff[:, :2], dim=1)) / self.step
-        lipschitz = torch.sqrt(1.0 + slope**2)
+        polyp = torch.zeros_like(slope)
         for k in range(len(self.polyps)):
             near = (self.z - self.polyps.centres[k, 2]).abs() <= self.polyps.radii[k] + self.step
-            lipschitz = lipschitz + near * (1.54 * self.polyps.heights[k] / self.polyps.radii[k])
-        inverse = []
-        for window in _WINDOWS_MM:
-            half = math.ceil(window / self.step) + 1
-            padded = F.pad(lipschitz[None, None], (half, half), mode="replicate")
-            inverse.append(1.0 / (1.02 * F.max_pool1d(padded, 2 * half + 1, stride=1)[0, 0]))
+            polyp = polyp + near * (1.54 * self.polyps.heights[k] / self.polyps.radii[k])
+        half = math.ceil(_WINDOW_MM / self.step) + 1
+
+        def window_max(x: torch.Tensor) -> torch.Tensor:
+            padded = F.pad(x[None, None], (half, half), mode="replicate")
+            return 1.02 * F.max_pool1d(padded, 2 * half + 1, stride=1)[0, 0]
+
+        inv_lipschitz = 1.0 / window_max(torch.sqrt(1.0 + slope**2) + polyp)
+        polyp_rate = window_max(polyp)
+        along_z = window_max(slope + polyp)
         deriv_diff = torch.cat([derivs[1:] - derivs[:-1], torch.zeros_like(derivs[:1])])
-        columns = [*values.T, *diff.T, *derivs.T, *deriv_diff.T]
-        return LumenTables(*(c.float().contiguous() for c in columns), tuple(c.float().contiguous() for c in inverse))
+        columns = [*values.T, *diff.T, *derivs.T, *deriv_diff.T, inv_lipschitz, along_z, 1.0 + polyp_rate]
+        return LumenTables(*(c.float().contiguous() for c in columns), has_polyps=bool(polyp.any()))
 
     def polyps_near(self, z_low: float, z_high: float, device: torch.device | str = "cpu") -> _Polyps:
         """The polyps whose bump reaches into `[z_low, z_high]`, float32 on `device`."""
@@ -229,8 +247,9 @@ class LumenGeometry:
             origin: the camera centre `(3,)` (inside the lumen).
             directions: unit ray directions `(n, 3)`, world frame.
             polyps: the polyps to include.
-            pixel_angle: angle subtended by one pixel (radians); the smallest step is one pixel's
-                footprint, `distance * pixel_angle`, so no surface thicker than a pixel is skipped.
+            pixel_angle: angle subtended by one pixel (radians); the smallest step is
+                `_MIN_STEP_PIXELS` (half) of a pixel's footprint `distance * pixel_angle`, so only a
+                sliver thinner than that, where a ray grazes a rim, can be skipped.
             cones: optional `(levels, cone_of_ray)`: `levels` a coarse-to-fine list of
                 `(axes (m, 3), half_angles (m,), parent (m,))` (each cone inside cone `parent` of the
                 level before), `cone_of_ray` `(n,)` the finest cone holding each ray. Cones are
@@ -250,7 +269,7 @@ class LumenGeometry:
         to_axis_x, to_axis_y = ox - tables.cx, oy - tables.cy
         step_x, step_y = -tables.dcx, -tables.dcy
 
-        def evaluate(t, dx, dy, dz, bounds):
+        def evaluate(t, dx, dy, dz, bound=None, across=None, along=None):
             u = torch.addcmul(u0, t, dz, value=scale).clamp_(0.0, top)
             i = u.int()
             frac = u.frac()
@@ -264,15 +283,17 @@ class LumenGeometry:
             if len(polyps):
                 xw, yw, zw = torch.addcmul(ox, t, dx), torch.addcmul(oy, t, dy), torch.addcmul(oz, t, dz)
                 f = f - polyps.bump(xw, yw, zw)
-            if not bounds:
+            if bound is None:
                 return f
-            # The radius of a ball around the point that no surface enters: f / L over a z-window
-            # no wider than the radius itself.
-            ball = None
-            for window, inv_lipschitz in zip(_WINDOWS_MM, tables.inv_lipschitz, strict=True):
-                radius = (f * inv_lipschitz.index_select(0, i)).clamp_max_(window)
-                ball = radius if ball is None else torch.maximum(ball, radius)
-            return f, ball
+            if bound == "ball":
+                # The radius of a ball around the point that no surface enters (f / L), no wider
+                # than the z-window of the bound.
+                return f, (f * tables.inv_lipschitz.index_select(0, i)).clamp_max_(_WINDOW_MM)
+            # How far along this ray no surface can be: f over the bound of |df/dt| on the ray.
+            rate = torch.addcmul(across, along, tables.along_z.index_select(0, i))
+            if tables.has_polyps:
+                rate = torch.addcmul(rate, across, tables.across.index_select(0, i) - 1.0)
+            return f, (f / rate).clamp_max_(_WINDOW_MM)
 
         dirs = [directions[:, k].contiguous() for k in range(3)]
         t = torch.zeros(n, device=device)
@@ -284,7 +305,7 @@ class LumenGeometry:
                 chord = 2.0 * torch.sin(0.5 * half_angles)
                 t_cone = torch.zeros_like(chord) if t_cone is None else t_cone.index_select(0, parent)
                 for _ in range(_CONE_ITERS[min(level, len(_CONE_ITERS) - 1)]):
-                    _, ball = evaluate(t_cone, *axis, True)
+                    _, ball = evaluate(t_cone, *axis, "ball")
                     # Every ray of the cone is free on [0, t] (induction); the ball around the axis
                     # point covers it on [t, t + advance].
                     advance = ((ball - t_cone * chord) / (1.0 + chord)).clamp_min_(0.0)
@@ -294,9 +315,11 @@ class LumenGeometry:
             t = t_cone.index_select(0, cone_of_ray)
 
         # Sphere tracing with freezing: a ray stops moving once f <= 0; the frozen rays are dropped
-        # when they are half of the active set (after their results are written back).
+        # (after their results are written back) once they are 1 - _COMPACT_BELOW of the active set.
         rays = {"t": t, "dx": dirs[0], "dy": dirs[1], "dz": dirs[2], "index": torch.arange(n, device=device)}
-        rays["f"], rays["ball"] = evaluate(t, *dirs, True)
+        rays["across"] = torch.sqrt(torch.addcmul(dirs[0] * dirs[0], dirs[1], dirs[1]))  # |d_xy|
+        rays["along"] = dirs[2].abs()
+        rays["f"], rays["ball"] = evaluate(t, *dirs, "ray", rays["across"], rays["along"])
         rays["last_step"], rays["last_f"] = torch.zeros(n, device=device), rays["f"].clone()
         result = {key: torch.zeros(n, device=device) for key in ("t", "f", "last_step", "last_f")}
         for iteration in range(_MAX_ITERS):
@@ -310,8 +333,10 @@ class LumenGeometry:
             rays["last_step"] = torch.maximum(step, rays["last_step"] - moving)
             rays["last_f"] = torch.maximum(f_pos, rays["last_f"] - moving)
             rays["t"] = t + step
-            rays["f"], rays["ball"] = evaluate(rays["t"], rays["dx"], rays["dy"], rays["dz"], True)
-            if iteration % 2:
+            rays["f"], rays["ball"] = evaluate(
+                rays["t"], rays["dx"], rays["dy"], rays["dz"], "ray", rays["across"], rays["along"]
+            )
+            if iteration % _CHECK_EVERY:
                 continue
             alive = rays["f"] > 0
             n_alive = int(torch.count_nonzero(alive))
@@ -327,10 +352,11 @@ class LumenGeometry:
             for key, value in result.items():
                 value.index_copy_(0, rays["index"], rays[key])
 
-        # False position on the brackets [t - last_step (f > 0), t (f <= 0)], a pixel footprint wide.
+        # False position on the brackets [t - last_step (f > 0), t (f <= 0)], half a pixel footprint
+        # wide (wider only for the stragglers).
         t_out, f_out = result["t"], result["f"]
         t_in, f_in = t_out - result["last_step"], result["last_f"]
-        args = (*dirs, False)
+        args = tuple(dirs)
         valid = ((f_in > 0) & (f_out <= 0)).float()
         for _ in range(_REFINE_ITERS):
             t_mid = t_out - f_out * (t_out - t_in) / (f_out - f_in).clamp_max(-1e-12)
@@ -351,8 +377,10 @@ class LumenTables:
 
     Values at the nodes (centreline `cx`, `cy`, radius `r`), differences to the next node (`dcx`,
     `dcy`, `dr`; linear interpolation), the z-derivatives (`gcx`, `gcy`, `gr`) with their
-    differences, for the normals, and inverse Lipschitz bounds of `f` over z-windows of half width
-    `_WINDOWS_MM`.
+    differences, for the normals, and bounds over z-windows of half width `_WINDOW_MM`: the inverse
+    Lipschitz constant of `f` (`inv_lipschitz`), the bound of `|df/dz|` (`along_z`) and one plus
+    the polyps' gradient bound (`across`), for the directional bound
+    `|df/dt| <= |d_xy| * across + |d_z| * along_z` along a unit ray `d`.
     """
 
     cx: torch.Tensor
@@ -367,12 +395,15 @@ class LumenTables:
     dgcx: torch.Tensor
     dgcy: torch.Tensor
     dgr: torch.Tensor
-    inv_lipschitz: tuple[torch.Tensor, ...]
+    inv_lipschitz: torch.Tensor
+    along_z: torch.Tensor
+    across: torch.Tensor
+    has_polyps: bool = False
 
     def to(self, device: torch.device | str) -> LumenTables:
         """The same tables on `device`."""
-        columns = [getattr(self, f.name).to(device) for f in fields(self) if f.name != "inv_lipschitz"]
-        return LumenTables(*columns, tuple(t.to(device) for t in self.inv_lipschitz))
+        columns = [getattr(self, f.name).to(device) for f in fields(self) if f.name != "has_polyps"]
+        return LumenTables(*columns, has_polyps=self.has_polyps)
 
 
 def sdf_with_gradient(geometry: LumenGeometry, tables: LumenTables, points: torch.Tensor, polyps: _Polyps):

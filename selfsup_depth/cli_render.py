@@ -1,0 +1,103 @@
+"""`selfsup-depth render`: write synthetic sequences in the SCARED layout."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+
+__all__ = ["add_render_parser", "parse_size"]
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """Parse `"HxW"` (for example `"256x320"`) into `(height, width)`.
+
+    Examples:
+        >>> parse_size("256x320")
+        (256, 320)
+    """
+    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", str(text))
+    if match is None:
+        raise ValueError(f"size: expected HEIGHTxWIDTH such as 256x320, got {text!r}")
+    height, width = int(match.group(1)), int(match.group(2))
+    if height < 8 or width < 8:
+        raise ValueError(f"size: expected a height and width of at least 8, got {text!r}")
+    return height, width
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        return parse_size(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error).removeprefix("size: ")) from None
+
+
+def _int_at_least(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def add_render_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the `render` subcommand to the `selfsup-depth` parser."""
+    parser = subparsers.add_parser(
+        "render",
+        help="render synthetic endoscopy sequences in the SCARED layout",
+        description="Render synthetic lumen sequences (images, exact depth, poses) and write them in "
+        "the SCARED AF-SfMLearner layout, with split files, so the SCARED loader reads them.",
+    )
+    parser.add_argument("--out", required=True, help="folder to create (written atomically)")
+    parser.add_argument("--sequences", type=_int_at_least(1), default=1, help="number of sequences (default 1)")
+    parser.add_argument("--frames", type=_int_at_least(3), default=20, help="frames per sequence (default 20)")
+    parser.add_argument("--size", type=_size, default=(256, 320), help="HEIGHTxWIDTH (default 256x320)")
+    parser.add_argument("--seed", type=_int_at_least(0), default=0, help="non-negative seed (default 0)")
+    parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    parser.add_argument(
+        "--threads",
+        type=_int_at_least(1),
+        default=None,
+        help="torch threads (default: torch's; 1 is best on a busy machine)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run_render)
+    return parser
+
+
+def run_render(args: argparse.Namespace) -> int:
+    """Run `selfsup-depth render`; returns the exit status."""
+    import torch
+    from tqdm import tqdm
+
+    from selfsup_depth.data.synthetic_scared import write_scared
+
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+
+    total = args.sequences * args.frames
+    with tqdm(total=total, unit="frame", desc="render", disable=args.no_progress) as bar:
+
+        def progress(done: int, _total: int) -> None:
+            bar.update(done - bar.n)
+
+        try:
+            root = write_scared(
+                args.out,
+                args.sequences,
+                args.frames,
+                args.size,
+                args.seed,
+                overwrite=args.overwrite,
+                progress=progress,
+            )
+        except FileExistsError as error:
+            print(f"selfsup-depth render: error: {error}", file=sys.stderr)
+            return 1
+    print(f"wrote {args.sequences} sequence(s) x {args.frames} frames at {args.size[0]}x{args.size[1]} to {root}")
+    return 0

@@ -1,0 +1,249 @@
+r"""Write synthetic sequences in the SCARED layout of AF-SfMLearner, so the SCARED loader reads them.
+
+The layout (see `reference/datasets_protocols.md`, sections 1.1-1.2), for sequence `s = 0..N-1`
+written as `dataset{s+1}/keyframe1` and frames numbered from 1 as `ffmpeg` numbers them:
+
+```
+root/
+  dataset1/keyframe1/image_02/data/0000000001.png                        left RGB, 8-bit
+  dataset1/keyframe1/image_02/data/groundtruth/scene_points000000.tiff   float32 X, Y, Z (mm)
+  dataset1/keyframe1/image_02/data/frame_data/frame_data000000.json      {"camera-pose": 4x4, ...}
+  ...
+  splits/train_files.txt, val_files.txt, test_files.txt                  "datasetX/keyframe1<TAB>frame<TAB>l"
+  synthetic.json                                                          seed, size, config, conventions
+```
+
+- **Index offset.** Image `%010d.png` of frame `k` (1-based) goes with `scene_points%06d.tiff` and
+  `frame_data%06d.json` of index `k - 1`, exactly as in the AF layout.
+- **Scene points.** A float32 3-channel TIFF of shape `(2H, W, 3)`: rows `0..H-1` hold the left
+  view's points `(X, Y, Z)` in mm in the left camera frame; rows `H..2H-1` stand for the right view
+  of the stereo release and are zeros (unknown, the convention of SCARED's interpolated sequences),
+  since there is no right camera. The channels are X, Y, Z **in file order**: OpenCV swaps the first
+  and third channels on write and on read, so the array is handed to `cv2.imwrite` as (Z, Y, X) and
+  `cv2.imread(path, cv2.IMREAD_UNCHANGED)` (or flag 3) returns (Z, Y, X) again, `[:, :, 0]` being Z
+  as in AF-SfMLearner's `export_gt_depth.py`, while `tifffile` returns (X, Y, Z).
+- **Camera pose.** `camera-pose` is `T_cam_from_keyframe = T_cam_from_world[k] @
+  inv(T_cam_from_world[0])` (float64, mm): it maps points of the first frame's camera (the
+  keyframe) into frame `k`'s camera, as scared_toolkit applies it to the keyframe point cloud.
+  So `pose[k] @ inv(pose[k-1])` (AF-SfMLearner's `export_gt_pose.py`) is `T_src_from_tgt` with
+  source `k` and target `k-1`. `camera-calibration` holds `KL = KR` (pixels of the written
+  images), zero distortion and `R = I`, `T = 0`.
+- **Splits.** Every frame with both neighbours (`2..M-1`), side `l`, tab-separated. With one
+  sequence all three splits use it; with two, train uses the first and val = test the second;
+  with more, test is the last sequence, val the one before, train the others.
+- **Atomic.** Everything is written into a temporary folder next to `root`, which is renamed to
+  `root` at the end; on any error it is removed, so a failure leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from selfsup_depth import __version__
+from selfsup_depth.data.synthetic import (
+    LumenConfig,
+    LumenScene,
+    _check_config,
+    _check_int,
+    _check_size,
+    derive_seed,
+)
+from selfsup_depth.geometry import invert_transform
+
+__all__ = ["scared_camera_pose", "scene_points", "write_scared"]
+
+logger = logging.getLogger(__name__)
+
+
+def scared_camera_pose(T_cam_from_world: torch.Tensor) -> torch.Tensor:
+    """SCARED's `camera-pose` of every frame: `T_cam_from_world[k] @ inv(T_cam_from_world[0])`.
+
+    Args:
+        T_cam_from_world: `(N, 4, 4)` camera poses, mm.
+
+    Returns:
+        `(N, 4, 4)` float64; the first is the identity.
+
+    Examples:
+        >>> T = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+        >>> T[:, 2, 3] = torch.tensor([5.0, 3.0])
+        >>> scared_camera_pose(T)[1, 2, 3].item()
+        -2.0
+    """
+    T = T_cam_from_world.to(torch.float64)
+    poses = T @ invert_transform(T[:1])[0]
+    poses[0] = torch.eye(4, dtype=torch.float64)  # exactly, not up to rounding
+    return poses
+
+
+def scene_points(depth: torch.Tensor, K: torch.Tensor) -> np.ndarray:
+    """The SCARED scene-points image of one frame: `(2H, W, 3)` float32 X, Y, Z in mm (left camera),
+    the left view on top, zeros (unknown) below.
+
+    Args:
+        depth: z-depth `(1, H, W)`, mm.
+        K: pixel intrinsics `(3, 3)`.
+
+    Examples:
+        >>> K = torch.tensor([[2.0, 0.0, 1.0], [0.0, 2.0, 1.0], [0.0, 0.0, 1.0]])
+        >>> points = scene_points(torch.full((1, 2, 3), 4.0), K)
+        >>> points.shape, points[0, 0].tolist(), points[2:].max().item()
+        ((4, 3, 3), [-2.0, -2.0, 4.0], 0.0)
+    """
+    _, height, width = depth.shape
+    z = depth[0].double().cpu().numpy()
+    Kd = K.double().cpu().numpy()
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    points = np.zeros((2 * height, width, 3), np.float32)
+    points[:height, :, 0] = (u - Kd[0, 2]) / Kd[0, 0] * z
+    points[:height, :, 1] = (v - Kd[1, 2]) / Kd[1, 1] * z
+    points[:height, :, 2] = depth[0].float().cpu().numpy()  # exactly the rendered float32 depth
+    return points
+
+
+def _split_lines(num_sequences: int, num_frames: int) -> dict[str, list[str]]:
+    folders = [f"dataset{s + 1}/keyframe1" for s in range(num_sequences)]
+    if num_sequences == 1:
+        parts = {"train": folders, "val": folders, "test": folders}
+    elif num_sequences == 2:
+        parts = {"train": folders[:1], "val": folders[1:], "test": folders[1:]}
+    else:
+        parts = {"train": folders[:-2], "val": folders[-2:-1], "test": folders[-1:]}
+    return {
+        name: [f"{folder}\t{frame}\tl" for folder in chosen for frame in range(2, num_frames)]
+        for name, chosen in parts.items()
+    }
+
+
+def _write_frame(data: Path, frame: int, image: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, pose) -> None:
+    rgb = (image.clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).cpu().numpy()
+    path = data / f"{frame + 1:010d}.png"
+    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[:, :, ::-1])):
+        raise OSError(f"could not write {path}")
+    points = scene_points(depth, K)
+    path = data / "groundtruth" / f"scene_points{frame:06d}.tiff"
+    # OpenCV writes channel 2 first: hand it (Z, Y, X) so that the file holds X, Y, Z.
+    if not cv2.imwrite(str(path), np.ascontiguousarray(points[:, :, ::-1])):
+        raise OSError(f"could not write {path}")
+    K_list = K.double().tolist()
+    record = {
+        "camera-pose": pose.tolist(),
+        "camera-calibration": {
+            "KL": K_list, "KR": K_list, "DL": [0.0] * 5, "DR": [0.0] * 5,
+            "R": np.eye(3).tolist(), "T": [0.0, 0.0, 0.0],
+        },
+    }  # fmt: skip
+    (data / "frame_data" / f"frame_data{frame:06d}.json").write_text(json.dumps(record))
+
+
+def write_scared(
+    root: str | os.PathLike,
+    num_sequences: int = 1,
+    num_frames: int = 20,
+    size: tuple[int, int] = (256, 320),
+    seed: int = 0,
+    config: LumenConfig | None = None,
+    *,
+    overwrite: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """Render `num_sequences` synthetic sequences and write them in the SCARED AF layout at `root`.
+
+    Sequence `s` is the scene of seed `derive_seed(seed, s)`, the same as sequence `s` of
+    :class:`~selfsup_depth.data.synthetic.SyntheticLumenDataset`. Frames are rendered and written one
+    at a time, so memory does not grow with the sequence length.
+
+    Args:
+        root: the folder to create.
+        num_sequences: number of sequences (>= 1).
+        num_frames: frames per sequence (>= 3: a split line needs frames t-1 and t+1).
+        size: `(height, width)` of the images and of the ground truth.
+        seed: non-negative int.
+        config: :class:`~selfsup_depth.data.synthetic.LumenConfig`; `None` for the defaults.
+        overwrite: replace an existing `root` (only once the new one is complete).
+        progress: called as `progress(frames_done, frames_total)` after each frame.
+
+    Returns:
+        `root` as a `Path`.
+
+    Raises:
+        FileExistsError: `root` exists and `overwrite` is False.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> out = write_scared(pathlib.Path(tempfile.mkdtemp()) / "scared", 1, 3, (16, 20))
+        >>> sorted(p.name for p in (out / "dataset1/keyframe1/image_02/data").iterdir())
+        ['0000000001.png', '0000000002.png', '0000000003.png', 'frame_data', 'groundtruth']
+        >>> (out / "splits/test_files.txt").read_text()
+        'dataset1/keyframe1\\t2\\tl\\n'
+    """
+    if not isinstance(root, str | os.PathLike):
+        raise TypeError(f"root: expected a path, got {type(root).__name__}")
+    num_sequences = _check_int(num_sequences, "num_sequences", 1)
+    num_frames = _check_int(num_frames, "num_frames", 3)
+    height, width = _check_size(size)
+    seed = _check_int(seed, "seed", 0)
+    config = _check_config(config)
+    if progress is not None and not callable(progress):
+        raise TypeError(f"progress: expected a callable or None, got {type(progress).__name__}")
+    root = Path(root)
+    if root.exists() and not overwrite:
+        raise FileExistsError(f"root: {root} exists (pass overwrite=True to replace it)")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
+    try:
+        total, done = num_sequences * num_frames, 0
+        for s in range(num_sequences):
+            scene = LumenScene(num_frames, derive_seed(seed, s), config)
+            K = scene.intrinsics(height, width)
+            poses = scared_camera_pose(scene.T_cam_from_world)
+            data = tmp / f"dataset{s + 1}" / "keyframe1" / "image_02" / "data"
+            (data / "groundtruth").mkdir(parents=True)
+            (data / "frame_data").mkdir()
+            for frame in range(num_frames):
+                image, depth = scene.render(frame, height, width)
+                _write_frame(data, frame, image, depth, K, poses[frame])
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+        (tmp / "splits").mkdir()
+        for name, lines in _split_lines(num_sequences, num_frames).items():
+            (tmp / "splits" / f"{name}_files.txt").write_text("".join(line + "\n" for line in lines))
+        info = {
+            "generator": f"selfsup_depth {__version__} synthetic lumen",
+            "seed": seed,
+            "sequence_seeds": [derive_seed(seed, s) for s in range(num_sequences)],
+            "num_sequences": num_sequences,
+            "num_frames": num_frames,
+            "height": height,
+            "width": width,
+            "K_normalized": [list(row) for row in config.K_normalized],
+            "depth_unit": "mm",
+            "camera_pose": "T_cam_from_keyframe (keyframe = frame 1 of the sequence)",
+            "scene_points_bottom_half": "zeros (no right view)",
+            "config": dataclasses.asdict(config),
+        }
+        (tmp / "synthetic.json").write_text(json.dumps(info, indent=2))
+        if root.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{root.name}.old-", dir=root.parent))
+            os.replace(root, old / root.name)
+            os.replace(tmp, root)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    logger.info("wrote %d synthetic sequences of %d frames to %s", num_sequences, num_frames, root)
+    return root
