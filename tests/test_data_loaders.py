@@ -225,9 +225,9 @@ def test_scared_af_sample_values_offsets_and_paths(tmp_path):
         w, h = 20 // 2**scale, 16 // 2**scale
         expected_K = torch.tensor([[0.82 * w, 0, 0.5 * w], [0, 1.02 * h, 0.5 * h], [0, 0, 1]])
         assert torch.allclose(sample["K"][scale], expected_K)
-    # poses: T_cam_from_world = inv(camera-pose) of frame_data000002; sources relative to the target
-    assert torch.allclose(sample["T_cam_from_world"], torch.tensor(np.linalg.inv(camera_pose(2)), dtype=torch.float32))
-    expected_rel = np.linalg.inv(camera_pose(3)) @ camera_pose(2)
+    # poses: T_cam_from_world = camera-pose of frame_data000002; sources relative to the target
+    assert torch.allclose(sample["T_cam_from_world"], torch.tensor(camera_pose(2), dtype=torch.float32))
+    expected_rel = camera_pose(3) @ np.linalg.inv(camera_pose(2))
     assert torch.allclose(sample["T_src_from_tgt"][1], torch.tensor(expected_rel, dtype=torch.float32), atol=1e-6)
     assert (sample["sequence"], sample["frame_index"], sample["side"]) == ("dataset1/keyframe1", 3, "l")
     batch = default_collate([sample, data[0]])

@@ -443,3 +443,25 @@ def test_bad_input_names_the_argument(call, error, name):
     with pytest.raises(error, match=name):
         call()
     assert not Path("/tmp/never-written").exists()
+
+
+def test_written_scared_layout_read_by_the_scared_loader_gives_the_rendered_data(tmp_path):
+    """The writer and the loader meet at the format: images (8-bit), depths and poses come back."""
+    from selfsup_depth.data import SCAREDDataset
+    from selfsup_depth.data.synthetic import SyntheticLumenDataset
+    from selfsup_depth.data.synthetic_scared import write_scared
+
+    root = write_scared(tmp_path / "scared", 1, 5, (32, 40), seed=3)
+    loaded = SCAREDDataset(
+        root, root / "splits" / "test_files.txt", height=32, width=40, num_scales=1, load_depth=True, load_pose=True
+    )
+    rendered = SyntheticLumenDataset(1, 5, (32, 40), seed=3)
+    assert len(loaded) == len(rendered) == 3
+    for index in range(3):
+        ours, truth = loaded[index], rendered[index]
+        assert ours["frame_index"] == truth["frame"] + 1  # SCARED frames are numbered from 1
+        for frame_id, key in ((0, "color"), (-1, "color_prev"), (1, "color_next")):
+            assert (ours["color"][frame_id][0] - truth[key]).abs().max() <= 0.5 / 255 + 1e-6
+        torch.testing.assert_close(ours["depth_gt"], truth["depth"].float())
+        torch.testing.assert_close(ours["T_src_from_tgt"][-1], truth["T_prev_from_tgt"], atol=1e-4, rtol=0)
+        torch.testing.assert_close(ours["T_src_from_tgt"][1], truth["T_next_from_tgt"], atol=1e-4, rtol=0)

@@ -94,10 +94,13 @@ def read_scared_depth(path: str | os.PathLike, *, view: str = "left", doubled: b
 
 
 def read_scared_pose(path: str | os.PathLike) -> np.ndarray:
-    """`T_cam_from_world` `(4, 4)` float64 from a ``frame_data%06d.json``: the inverse of ``camera-pose``.
+    """`T_cam_from_world` `(4, 4)` float64 from a ``frame_data%06d.json``: its ``camera-pose`` as stored.
 
-    ``camera-pose`` is the da Vinci kinematic pose of the camera (camera to world, mm); EndoDAC
-    uses its inverse the same way.
+    We read ``camera-pose`` as mapping world (keyframe) points into the frame's camera, so that
+    ``pose[f] @ inv(pose[f-1])`` is the relative pose, as in AF-SfMLearner's ``export_gt_pose.py``.
+    The synthetic writer uses the same convention, and a round-trip test checks it. EndoDAC's loader
+    inverts ``camera-pose`` instead; which reading matches the real kinematics has not been checked
+    on real SCARED data.
 
     Raises:
         FileNotFoundError: if the file does not exist.
@@ -109,7 +112,7 @@ def read_scared_pose(path: str | os.PathLike) -> np.ndarray:
         >>> with tempfile.TemporaryDirectory() as tmp:
         ...     _ = (Path(tmp) / "f.json").write_text(json.dumps({"camera-pose": pose.tolist()}))
         ...     float(read_scared_pose(Path(tmp) / "f.json")[2, 3])
-        -5.0
+        5.0
     """
     path = Path(path)
     if not path.is_file():
@@ -121,7 +124,7 @@ def read_scared_pose(path: str | os.PathLike) -> np.ndarray:
             from None
     if pose.shape != (4, 4) or not np.isfinite(pose).all():
         raise ValueError(f"{str(path)!r}: 'camera-pose' must be a finite 4x4 matrix, got shape {pose.shape}")
-    return np.linalg.inv(pose)
+    return pose
 
 
 class SCAREDDataset(FrameSequenceDataset):
