@@ -6,7 +6,7 @@ import argparse
 import re
 import sys
 
-__all__ = ["add_render_parser", "parse_size"]
+__all__ = ["add_render_parser", "parse_size", "run_render"]
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -46,7 +46,14 @@ def _int_at_least(minimum: int):
 
 
 def add_render_parser(subparsers) -> argparse.ArgumentParser:
-    """Add the `render` subcommand to the `selfsup-depth` parser."""
+    """Add the `render` subcommand to the `selfsup-depth` parser.
+
+    Examples:
+        >>> parser = argparse.ArgumentParser()
+        >>> _ = add_render_parser(parser.add_subparsers(dest="command"))
+        >>> parser.parse_args(["render", "--out", "x", "--size", "64x80"]).size
+        (64, 80)
+    """
     parser = subparsers.add_parser(
         "render",
         help="render synthetic endoscopy sequences in the SCARED layout",
@@ -71,7 +78,18 @@ def add_render_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run_render(args: argparse.Namespace) -> int:
-    """Run `selfsup-depth render`; returns the exit status."""
+    """Run `selfsup-depth render`; returns the exit status.
+
+    Examples:
+        >>> import tempfile
+        >>> parser = argparse.ArgumentParser()
+        >>> _ = add_render_parser(parser.add_subparsers(dest="command"))
+        >>> out = tempfile.mkdtemp() + "/scared"
+        >>> args = parser.parse_args(["render", "--out", out, "--frames", "3", "--size", "16x20", "--no-progress"])
+        >>> run_render(args)  # doctest: +ELLIPSIS
+        wrote 1 sequence(s) x 3 frames at 16x20 to ...
+        0
+    """
     import torch
     from tqdm import tqdm
 

@@ -9,7 +9,7 @@ AF-SfMLearner layout, so a default run and a real SCARED run go through the same
 What is modelled (all lengths in **mm**):
 
 - geometry: a tube around a smooth centreline (sums of low-frequency sinusoids in x and y as
-  functions of the world coordinate z), a slowly varying radius (10-25 mm), haustral folds (ring
+  functions of the world coordinate z), a slowly varying radius (about 10-21 mm by default), haustral folds (ring
   ridges of Gaussian profile, their ring centre offset so that a fold is deeper on one side) that
   occlude the wall behind them, optional polyp-like bumps, and optional peristalsis (a travelling
   radial wave, off by default; with it on the scene is no longer rigid);

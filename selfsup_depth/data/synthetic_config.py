@@ -23,8 +23,8 @@ class LumenConfig:
 
     Attributes:
         radius_mm: range of a sequence's mean lumen radius.
-        radius_variation: relative amplitude of the slow radius changes along the tube (the local
-            radius is kept in [10, 25] mm).
+        radius_variation: relative amplitude of the slow radius changes along the tube (with the
+            defaults the local radius stays within about 10-21 mm).
         bend_amplitude_mm: amplitude of the centreline's sideways excursions.
         bend_wavelength_mm: range of the centreline's bend wavelengths.
         fold_spacing_mm: range of the distance between consecutive haustral folds.

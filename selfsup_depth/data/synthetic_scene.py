@@ -381,6 +381,12 @@ class LumenTables:
     Lipschitz constant of `f` (`inv_lipschitz`), the bound of `|df/dz|` (`along_z`) and one plus
     the polyps' gradient bound (`across`), for the directional bound
     `|df/dt| <= |d_xy| * across + |d_z| * along_z` along a unit ray `d`.
+
+    Examples:
+        >>> from selfsup_depth.data.synthetic import LumenScene
+        >>> tables = LumenScene(2, seed=0).tables(0)
+        >>> tables.r.shape == tables.inv_lipschitz.shape, bool((tables.inv_lipschitz <= 1).all())
+        (True, True)
     """
 
     cx: torch.Tensor
@@ -412,6 +418,14 @@ def sdf_with_gradient(geometry: LumenGeometry, tables: LumenTables, points: torc
     Returns:
         `(f, grad, phi)`: `f` `(n,)` mm; `grad` a tuple of three `(n,)` components (it points into
         the lumen); `phi` `(n,)` the angle around the (fold-offset) centreline, radians in `[-pi, pi]`.
+
+    Examples:
+        >>> from selfsup_depth.data.synthetic import LumenScene
+        >>> scene = LumenScene(2, seed=0)
+        >>> axis = scene.geometry.centreline(torch.tensor([10.0])).float()
+        >>> f, grad, phi = sdf_with_gradient(scene.geometry, scene.tables(0), axis, scene.geometry.polyps)
+        >>> bool(f[0] > 5), round(float(grad[0][0] ** 2 + grad[1][0] ** 2), 4)  # |grad_xy f| = 1
+        (True, 1.0)
     """
     top = float(tables.r.shape[0] - 1)
     px, py, pz = (points[:, k].contiguous() for k in range(3))
@@ -447,6 +461,14 @@ def build_camera_path(config, geometry: LumenGeometry, z_cam: torch.Tensor, gen:
     The camera centre follows the smooth centreline with a small, smooth lateral offset (at most
     `lateral_offset` times the narrowest free radius), looks at the centreline `look_ahead_mm`
     ahead, with a random constant roll and smooth rotation jitter. Axes: x right, y down, z forward.
+
+    Examples:
+        >>> from selfsup_depth.data.synthetic import LumenConfig
+        >>> z_cam, gen = torch.tensor([0.0, 2.0], dtype=torch.float64), torch.Generator().manual_seed(0)
+        >>> geometry = LumenGeometry(LumenConfig(), z_cam, gen)
+        >>> T = build_camera_path(LumenConfig(), geometry, z_cam, gen)
+        >>> T.shape, bool((geometry.clearance(torch.linalg.inv(T)[:, :3, 3]) > 1).all())
+        (torch.Size([2, 4, 4]), True)
     """
     cfg = config
     n = z_cam.shape[0]

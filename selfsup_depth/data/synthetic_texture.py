@@ -31,6 +31,11 @@ class LumenTexture:
             so columns span the angle `[-pi, pi]`.
         z_start: world z of row 0, mm.
         texel_mm: row spacing, mm.
+
+    Examples:
+        >>> texture = LumenTexture(torch.full((1, 3, 4, 5), 0.5), z_start=0.0, texel_mm=1.0)
+        >>> texture.sample(torch.tensor([0.0, 3.0]), torch.tensor([1.0, 2.5])).shape
+        torch.Size([3, 2])
     """
 
     atlas: torch.Tensor
@@ -109,7 +114,16 @@ def _draw_vessels(gen: torch.Generator, canvas: np.ndarray, count: int, margin: 
 
 
 def build_texture(config, geometry: LumenGeometry, gen: torch.Generator) -> LumenTexture:
-    """The mucosa albedo atlas of a scene (value noise plus vessels), float32."""
+    """The mucosa albedo atlas of a scene (value noise plus vessels), float32.
+
+    Examples:
+        >>> from selfsup_depth.data.synthetic import LumenConfig
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> geometry = LumenGeometry(LumenConfig(), torch.tensor([0.0], dtype=torch.float64), gen)
+        >>> atlas = build_texture(LumenConfig(), geometry, gen).atlas
+        >>> atlas.shape[:2], bool(torch.equal(atlas[..., 0], atlas[..., -1]))  # the angle wraps
+        (torch.Size([1, 3]), True)
+    """
     cfg = config
     z_end = geometry.z_start + geometry.step * (geometry.z.shape[0] - 1)
     rows = math.ceil((z_end - geometry.z_start) / TEXEL_MM) + 1
