@@ -33,7 +33,7 @@ def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data-root", type=Path, help="SCARED folder in the AF layout (default: synthetic data)")
     parser.add_argument("--run-dir", type=Path, default=Path("runs/mdass_demo"))
-    parser.add_argument("--steps", type=int, default=150, help="training steps on the synthetic default")
+    parser.add_argument("--steps", type=int, default=100, help="training steps on the synthetic default")
     parser.add_argument("--preset", default="6", help="Table 2 ablation ID (6 = full M-DASS)")
     parser.add_argument("--baselines", action="store_true", help="also train Monodepth2 and AF-SfMLearner")
     parser.add_argument("--seed", type=int, default=0)
