@@ -15,13 +15,13 @@ pose, matmul, ...), so that load from other jobs on a shared machine hits all of
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
+from _machine import cpu_model
 from torch.utils.flop_counter import FlopCounterMode
 
 from selfsup_depth.networks import create_model
@@ -99,17 +99,6 @@ def run_interleaved(contenders: list[Contender], repeats: int, device: torch.dev
             contender.times.append(time.perf_counter() - start)
 
 
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=12)
@@ -124,7 +113,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    machine = torch.cuda.get_device_name(device) if device.type == "cuda" else _cpu_name()
+    machine = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_model()
     print(f"machine: {machine}; torch {torch.__version__}; {torch.get_num_threads()} threads; "
           f"batch {args.batch} at {args.height}x{args.width}; median of {args.repeats}\n")
 

@@ -19,23 +19,13 @@ import warnings
 
 import numpy as np
 import torch
+from _machine import cpu_model
 from sklearn.decomposition import NMF
 
 from selfsup_depth.segmentation import nmf
 
 K = 4
 ITERS = 50
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def blas_info() -> str:

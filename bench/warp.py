@@ -17,12 +17,12 @@ not available, so we report the size of the tensors each method keeps for backwa
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 
 import torch
 import torch.nn.functional as F
+from _machine import cpu_model
 from kornia.geometry.depth import warp_frame_depth
 
 from selfsup_depth.geometry import axis_angle_translation_to_matrix, backproject, project
@@ -116,7 +116,7 @@ def main() -> None:
     parser.add_argument("--large-batch", type=int, default=2, help="batch of the 1024x1280 case")
     args = parser.parse_args()
     device = torch.device(args.device)
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or platform.machine()
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_model()
     print(f"device: {device} ({name}), torch {torch.__version__}, threads {torch.get_num_threads()}")
     print()
     print("| case | pass | ours (ms, with mask) | kornia (ms, no mask) | grid_sample floor (ms) "

@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
+from selfsup_depth._atomic import atomic_write_bytes
 from selfsup_depth.data import create_dataset
 from selfsup_depth.engine import TrainerConfig, evaluate_depth, train
 from selfsup_depth.metrics import DEPTH_METRIC_NAMES
@@ -49,16 +48,12 @@ def row(name: str, metrics: dict) -> str:
     return f"| {name} | {values} | {metrics['num_frames']} |"
 
 
-def write_png_atomic(path: Path, image: np.ndarray) -> None:
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        if not cv2.imwrite(tmp, image):
-            raise OSError(f"could not write {path}")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+def write_png_atomic(path: Path, image_bgr: np.ndarray) -> None:
+    """Encode a PNG and write it atomically, so an interrupted run leaves no half-written file."""
+    ok, encoded = cv2.imencode(".png", image_bgr)
+    if not ok:
+        raise OSError(f"could not encode {path}")
+    atomic_write_bytes(path, encoded.tobytes())
 
 
 def save_pictures(recipe, dataset, out_dir: Path, count: int = 4) -> Path:

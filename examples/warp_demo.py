@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
+from selfsup_depth._atomic import atomic_write_bytes
 from selfsup_depth.geometry import axis_angle_translation_to_matrix, normalized_to_pixel_intrinsics
 from selfsup_depth.metrics import DepthMetricsAccumulator, snippet_pose_errors
 from selfsup_depth.warp import warp_frame
@@ -59,17 +58,11 @@ def render(K: torch.Tensor, T_cam_from_tgt: torch.Tensor) -> tuple[torch.Tensor,
 
 
 def write_png_atomic(path: Path, image_bgr: np.ndarray) -> None:
-    """Write through a temporary file and rename, so an interrupted run leaves no half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        if not cv2.imwrite(tmp, image_bgr):
-            raise OSError(f"could not write {path}")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    """Encode a PNG and write it atomically, so an interrupted run leaves no half-written file."""
+    ok, encoded = cv2.imencode(".png", image_bgr)
+    if not ok:
+        raise OSError(f"could not encode {path}")
+    atomic_write_bytes(path, encoded.tobytes())
 
 
 def main() -> None:
