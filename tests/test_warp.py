@@ -103,6 +103,15 @@ def test_points_behind_source_camera_are_invalid():
     assert torch.isfinite(warped).all()
 
 
+def test_point_behind_the_camera_on_its_axis_is_invalid():
+    # With the principal point at pixel (0, 0), the target pixel (0, 0) lands on the source camera's
+    # axis behind it: its coordinates stay "in bounds", so only the depth test can reject it.
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = -12.0
+    _, valid = warp_frame(torch.rand(1, 1, 5, 5), torch.full((1, 1, 5, 5), 10.0), T, make_K(4, 4, 0, 0))
+    assert valid[0, 0, 0, 0] == 0
+
+
 def test_points_outside_source_image_and_missing_depth_are_invalid():
     T = torch.eye(4)[None].clone()
     T[0, 0, 3] = 100.0

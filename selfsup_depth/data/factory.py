@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 from selfsup_depth.data.scared import SCAREDDataset
 from selfsup_depth.data.synthetic import SyntheticLumenDataset
-from selfsup_depth.geometry import pixel_to_normalized_intrinsics
+from selfsup_depth.geometry import intrinsics_for_scale, pixel_to_normalized_intrinsics
 
 __all__ = ["DATASETS", "SyntheticTrainingDataset", "create_dataset"]
 
@@ -75,12 +75,7 @@ class SyntheticTrainingDataset(torch.utils.data.Dataset):
             for f, key in ((0, "color"), (-1, "color_prev"), (1, "color_next"))
         }
         K_norm = pixel_to_normalized_intrinsics(raw["K"].float(), height, width)
-        K = {}
-        for s in range(self.num_scales):
-            Ks = K_norm.clone()
-            Ks[0] *= width // 2**s
-            Ks[1] *= height // 2**s
-            K[s] = Ks
+        K = {s: intrinsics_for_scale(K_norm, height, width, s) for s in range(self.num_scales)}
         return {
             "color": color,
             "color_aug": color,
