@@ -251,15 +251,26 @@ class DepthMetricsAccumulator:
 
     def update(self, pred: ArrayLike, gt: ArrayLike, mask: ArrayLike | None = None) -> None:
         """Add a batch of frames; arguments as in `depth_metrics`."""
-        result = depth_metrics(
-            pred, gt, scaling=self.scaling, min_depth=self.min_depth, max_depth=self.max_depth, mask=mask
+        self.add(
+            depth_metrics(pred, gt, scaling=self.scaling, min_depth=self.min_depth, max_depth=self.max_depth, mask=mask)
         )
+
+    def add(self, result: dict[str, torch.Tensor]) -> list[dict[str, float | int]]:
+        """Add frames already scored by `depth_metrics` (with this accumulator's settings).
+
+        Returns:
+            One row per frame: ``frame`` (its position since the last `reset`), the seven metrics,
+            ``scale`` and ``num_valid``, as Python numbers.
+        """
         values = {key: tensor.cpu().tolist() for key, tensor in result.items()}
+        rows = []
         for j, num_valid in enumerate(values["num_valid"]):
             frame = self._num_seen
             self._num_seen += 1
+            row = {"frame": frame, **{key: column[j] for key, column in values.items()}}
+            rows.append(row)
             if self.keep_per_frame:
-                self._rows.append({"frame": frame, **{key: column[j] for key, column in values.items()}})
+                self._rows.append(row)
             if num_valid == 0:
                 self._num_skipped += 1
                 logger.warning(
@@ -273,6 +284,7 @@ class DepthMetricsAccumulator:
             for key in DEPTH_METRIC_NAMES:
                 self._sums[key] += values[key][j]
             self._ratios.append(values["scale"][j])
+        return rows
 
     def compute(self) -> dict[str, float | int]:
         """Mean of each metric over the usable frames, with counts and scale statistics.
