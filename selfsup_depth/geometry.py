@@ -8,6 +8,8 @@ Conventions (see the *Conventions* page of the docs):
 - poses are 4x4 rigid transforms named for their direction, `T_src_from_tgt` maps points in target
   camera coordinates to source camera coordinates (the paper's \(M^{t \to s}\));
 - geometry runs in float32 or float64, never in half precision, even under autocast.
+- inputs are checked: a wrong shape, dtype or device, a NaN or infinite value, or singular
+  intrinsics raise a `ValueError` or `TypeError` that names the argument.
 """
 
 from __future__ import annotations
@@ -54,7 +56,16 @@ def _check_intrinsics(K: torch.Tensor, name: str) -> torch.Tensor:
     else:
         check_shape(K, "B 3 3", name)
     check_finite(K, name)
+    check_invertible_intrinsics(K, name)
     return K
+
+
+def check_invertible_intrinsics(K: torch.Tensor, name: str) -> None:
+    """Raise `ValueError` if a `(B, 3, 3)` intrinsics matrix is singular (relative to its scale)."""
+    det = torch.linalg.det(K.to(geometry_dtype(K)))
+    scale = K.abs().amax(dim=(-1, -2)).clamp_min(1e-30)
+    if bool((det.abs() <= 1e-9 * scale**3).any()):
+        raise ValueError(f"{name}: expected invertible intrinsics, got a singular matrix (det = {det.tolist()})")
 
 
 def normalized_to_pixel_intrinsics(K_norm: torch.Tensor, height: int, width: int) -> torch.Tensor:
@@ -200,6 +211,8 @@ def axis_angle_translation_to_matrix(
     dims = check_shape(axis_angle, "B 3", "axis_angle")
     check_shape(translation, "B 3", "translation", dims)
     check_same_device([("axis_angle", axis_angle), ("translation", translation)])
+    check_finite(axis_angle, "axis_angle")
+    check_finite(translation, "translation")
     dtype = geometry_dtype(axis_angle, translation)
     with torch.autocast(axis_angle.device.type, enabled=False):
         R = kgc.axis_angle_to_rotation_matrix(axis_angle.to(dtype))
@@ -225,6 +238,7 @@ def matrix_to_axis_angle_translation(T: torch.Tensor) -> tuple[torch.Tensor, tor
     """
     check_floating(T, "T")
     check_shape(T, "B 4 4", "T")
+    check_finite(T, "T")
     with torch.autocast(T.device.type, enabled=False):
         T = T.to(geometry_dtype(T))
         return kgc.rotation_matrix_to_axis_angle(T[:, :3, :3].contiguous()), T[:, :3, 3]
@@ -242,6 +256,7 @@ def invert_transform(T: torch.Tensor) -> torch.Tensor:
     """
     check_floating(T, "T")
     check_shape(T, "B 4 4", "T")
+    check_finite(T, "T")
     R_t = T[:, :3, :3].transpose(-1, -2)
     out = torch.zeros_like(T)
     out[:, :3, :3] = R_t
@@ -298,6 +313,7 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     check_tensor(K, "K")
     check_same_device([("depth", depth), ("K", K)])
     K = _check_intrinsics(K, "K")
+    check_finite(depth, "depth")
     if K.shape[0] not in (1, dims["B"]):
         raise ValueError(f"K: expected shape ({dims['B']}, 3, 3) or (3, 3), got {tuple(K.shape)}")
     B, _, H, W = depth.shape
@@ -331,6 +347,7 @@ def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-6) -> tuple[t
     check_tensor(K, "K")
     check_same_device([("points", points), ("K", K)])
     K = _check_intrinsics(K, "K")
+    check_finite(points, "points")
     if K.shape[0] not in (1, points.shape[0]):
         raise ValueError(f"K: expected shape ({points.shape[0]}, 3, 3) or (3, 3), got {tuple(K.shape)}")
     dtype = geometry_dtype(points, K)

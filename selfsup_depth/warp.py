@@ -21,7 +21,7 @@ from selfsup_depth._checks import (
     check_same_device,
     check_shape,
 )
-from selfsup_depth.geometry import geometry_dtype, pixel_grid
+from selfsup_depth.geometry import check_invertible_intrinsics, geometry_dtype, pixel_grid
 
 __all__ = ["ViewSynthesis", "flow_warp", "forward_splat_occupancy", "forward_splat_weights", "warp_frame"]
 
@@ -37,10 +37,7 @@ def _check_batched_intrinsics(K: torch.Tensor, name: str, batch: int) -> torch.T
     else:
         check_shape(K, "B 3 3", name, {"B": batch})
     check_finite(K, name)
-    det = torch.linalg.det(K.to(geometry_dtype(K)))
-    scale = K.abs().amax(dim=(-1, -2)).clamp_min(1e-30)
-    if bool((det.abs() <= 1e-9 * scale**3).any()):
-        raise ValueError(f"{name}: expected invertible intrinsics, got a singular matrix (det = {det.tolist()})")
+    check_invertible_intrinsics(K, name)
     return K
 
 
@@ -227,9 +224,10 @@ def flow_warp(
         ([1.0, 2.0, 3.0, 0.0], [1.0, 1.0, 1.0, 0.0])
     """
     check_floating(source, "source")
+    check_floating(flow, "flow")
+    check_same_device([("source", source), ("flow", flow)])
     dims = _check_flow(flow)
     check_shape(source, "B C H W", "source", dims)
-    check_same_device([("source", source), ("flow", flow)])
     check_choice(padding_mode, _PADDING_MODES, "padding_mode")
     check_choice(mode, _SAMPLING_MODES, "mode")
     batch, height, width = dims["B"], dims["H"], dims["W"]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from selfsup_depth._checks import check_floating, check_same_device, check_shape
+from selfsup_depth._checks import check_finite, check_floating, check_same_device, check_shape
 from selfsup_depth.geometry import backproject, geometry_dtype, invert_transform
 from selfsup_depth.losses._common import check_like, check_map, check_mask, check_positive, masked_mean
 from selfsup_depth.warp import warp_frame
@@ -65,6 +65,7 @@ def source_depth_to_target(
     check_floating(T_src_from_tgt, "T_src_from_tgt")
     check_shape(T_src_from_tgt, "B 4 4", "T_src_from_tgt", {"B": dims["B"]})
     check_same_device([("depth_tgt", depth_tgt), ("source_depth", source_depth), ("T_src_from_tgt", T_src_from_tgt)])
+    check_finite(source_depth, "source_depth")
     batch, _, src_h, src_w = source_depth.shape
     dtype = geometry_dtype(source_depth, T_src_from_tgt)
     with torch.autocast(source_depth.device.type, enabled=False):
