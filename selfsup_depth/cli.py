@@ -6,8 +6,11 @@ import argparse
 import sys
 
 from selfsup_depth import __version__
+from selfsup_depth.cli_ablate import add_ablate_parser
+from selfsup_depth.cli_eval import add_evaluate_parser, add_evaluate_pose_parser
+from selfsup_depth.cli_predict import add_predict_parser
 from selfsup_depth.cli_render import add_render_parser
-from selfsup_depth.cli_train import add_evaluate_parser, add_train_parser
+from selfsup_depth.cli_train import add_train_parser
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,6 +23,9 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     add_train_parser(subparsers)
     add_evaluate_parser(subparsers)
+    add_evaluate_pose_parser(subparsers)
+    add_predict_parser(subparsers)
+    add_ablate_parser(subparsers)
     add_render_parser(subparsers)
     return parser
 

@@ -1,4 +1,4 @@
-"""The ``train`` and ``evaluate`` subcommands of `selfsup-depth` (hooked into `selfsup_depth.cli`).
+"""The ``train`` subcommand of `selfsup-depth` (hooked into `selfsup_depth.cli`; ``evaluate`` is in `cli_eval`).
 
 ``train`` resolves the settings in this order, later winning: the recipe's defaults, ``--preset``,
 ``--config FILE`` (JSON, or YAML with PyYAML), ``--set key=value`` and the explicit flags
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import difflib
-import json
 import logging
 import os
 import signal
@@ -27,14 +26,7 @@ from typing import Any
 
 from selfsup_depth import __version__
 
-__all__ = [
-    "add_evaluate_parser",
-    "add_train_parser",
-    "format_metrics_row",
-    "resolve_train_settings",
-    "run_evaluate",
-    "run_train",
-]
+__all__ = ["add_train_parser", "resolve_train_settings", "run_train"]
 
 logger = logging.getLogger(__name__)
 
@@ -282,124 +274,4 @@ def run_train(
     if result.val_metrics:
         summary += "; val " + ", ".join(f"{k} {result.val_metrics[k]:.4f}" for k in _METRICS if k in result.val_metrics)
     _say(summary)
-    return 0
-
-
-# -- evaluate -----------------------------------------------------------------------------------------
-
-
-def add_evaluate_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add ``evaluate`` to `subparsers`; the parsed namespace's ``func`` is :func:`run_evaluate`."""
-    parser = subparsers.add_parser(
-        "evaluate",
-        help="depth metrics of a checkpoint (Table 1 protocol)",
-        description="Predict at the training resolution, resize the disparity to the ground truth, invert, "
-        "median-scale per frame, cap, and average the seven metrics over frames.",
-    )
-    parser.add_argument("--checkpoint", required=True, help="a checkpoint written by 'selfsup-depth train'")
-    parser.add_argument("--data", default="synthetic", help="dataset name (default: synthetic)")
-    parser.add_argument("--data-root", help="dataset folder")
-    parser.add_argument("--split", default="test", help="split to evaluate (default: test)")
-    parser.add_argument("--batch-size", type=int, default=1, help="frames per forward pass (default: 1)")
-    parser.add_argument("--num-workers", type=int, default=2, help="DataLoader workers (default: 2)")
-    parser.add_argument("--device", help="cpu, cuda or cuda:N (default: CUDA when available)")
-    parser.add_argument("--min-depth", type=float, default=1e-3, help="ground-truth floor (default: 1e-3)")
-    parser.add_argument("--max-depth", type=float, default=150.0, help="depth cap (default: 150, SCARED mm)")
-    parser.add_argument("--scaling", default="median", help="'median' (default), 'none' or a fixed factor")
-    parser.add_argument("--output", help="JSON file for the metrics (default: next to the checkpoint)")
-    parser.set_defaults(func=run_evaluate)
-    return parser
-
-
-def _parse_scaling(text: str) -> str | float:
-    if text in ("median", "none"):
-        return text
-    try:
-        return float(text)
-    except ValueError:
-        raise ValueError(f"--scaling: expected 'median', 'none' or a number, got {text!r}") from None
-
-
-def format_metrics_row(label: str, metrics: Mapping[str, float]) -> str:
-    """A Table-1 style header and row (Markdown) of the seven depth metrics.
-
-    Examples:
-        >>> print(format_metrics_row("mdass", dict.fromkeys(_METRICS, 0.5)))
-        | run | abs_rel | sq_rel | rmse | rmse_log | a1 | a2 | a3 |
-        | mdass | 0.500 | 0.500 | 0.500 | 0.500 | 0.500 | 0.500 | 0.500 |
-    """
-    header = "| run | " + " | ".join(_METRICS) + " |"
-    return header + "\n| " + label + " | " + " | ".join(f"{metrics[k]:.3f}" for k in _METRICS) + " |"
-
-
-def run_evaluate(
-    args: argparse.Namespace,
-    *,
-    recipes: Mapping[str, Any] | None = None,
-    create_recipe: Callable[..., Any] | None = None,
-    create_dataset: Callable[..., Any] | None = None,
-) -> int:
-    """Run ``selfsup-depth evaluate``; returns the exit status (0, or 2 for a bad input).
-
-    The recipe is rebuilt from the config stored in the checkpoint (loaded with ``weights_only=True``);
-    factories as in :func:`run_train`.
-    """
-    _setup_logging()
-    try:
-        import torch
-        from torch.utils.data import DataLoader
-
-        from selfsup_depth.checkpoint import load_checkpoint
-        from selfsup_depth.config import build_config, write_config_json
-        from selfsup_depth.engine import evaluate_depth, move_to_device
-
-        recipes, create_recipe, create_dataset = _factories(recipes, create_recipe, create_dataset)
-        checkpoint = Path(args.checkpoint)
-        state = load_checkpoint(checkpoint)
-        name = state.get("recipe")
-        recipe_class = _lookup(recipes, name)
-        config = build_config(recipe_class.config_class, state["config"], names=[f"checkpoint {str(checkpoint)!r}"])
-        scaling = _parse_scaling(args.scaling)
-        device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        dataset = create_dataset(args.data, root=args.data_root, split=args.split, config=config)
-        recipe = create_recipe(name, config)
-        recipe.load_state_dict(state["model"])
-        recipe.to(device)
-        loader = DataLoader(dataset, batch_size=args.batch_size, shuffle=False, num_workers=args.num_workers)
-        metrics = evaluate_depth(
-            recipe,
-            (move_to_device(batch, device) for batch in loader),
-            device=device,
-            min_depth=args.min_depth,
-            max_depth=args.max_depth,
-            scaling=scaling,
-        )
-    except (ValueError, TypeError, FileNotFoundError, ImportError) as err:
-        _say(f"selfsup-depth evaluate: error: {err}", error=True)
-        return _EXIT_USAGE
-    except RuntimeError as err:  # e.g. the checkpoint's weights do not fit the rebuilt recipe
-        _say(f"selfsup-depth evaluate: failed: {err}", error=True)
-        return _EXIT_FAILED
-    output = (
-        Path(args.output)
-        if args.output
-        else checkpoint.with_name(f"{checkpoint.stem}_eval_{args.data}_{args.split}.json")
-    )
-    report = {
-        "checkpoint": str(checkpoint),
-        "recipe": name,
-        "global_step": state.get("global_step"),
-        "data": args.data,
-        "data_root": args.data_root,
-        "split": args.split,
-        "min_depth": args.min_depth,
-        "max_depth": args.max_depth,
-        "scaling": scaling,
-        "metrics": metrics,
-        "library_version": __version__,
-    }
-    write_config_json(report, output)
-    _say(format_metrics_row(f"{name} {args.data}/{args.split}", metrics))
-    _say(f"{metrics['num_frames']} frames; metrics written to {output}")
-    logger.debug("evaluation report: %s", json.dumps(report))
     return 0

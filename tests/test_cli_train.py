@@ -11,7 +11,8 @@ import pytest
 from engine_toys import ToyDataset, ToyRecipe, TwoPhaseToy
 
 from selfsup_depth.checkpoint import load_checkpoint, save_checkpoint
-from selfsup_depth.cli_train import add_evaluate_parser, add_train_parser, resolve_train_settings
+from selfsup_depth.cli_eval import add_evaluate_parser
+from selfsup_depth.cli_train import add_train_parser, resolve_train_settings
 
 
 class PresetToy(ToyRecipe):
@@ -119,7 +120,7 @@ def test_evaluate_rebuilds_the_recipe_from_the_checkpoint(tmp_path, capsys):
     args = parse("evaluate", "--checkpoint", str(checkpoint), "--data", "toy", "--num-workers", "0")
     assert args.func(args, **FACTORIES) == 0
     out = capsys.readouterr().out
-    assert "| run | abs_rel | sq_rel | rmse | rmse_log | a1 | a2 | a3 |" in out and "| toy toy/test | " in out
+    assert "| Method | Abs-Rel↓ | Sq-Rel↓ | RMSE↓ | RMSE-log↓ | δ ↑ |" in out and "| toy (toy/test) | " in out
     report = json.loads((checkpoint.parent / "latest_eval_toy_test.json").read_text())
     assert report["recipe"] == "toy" and report["metrics"]["num_frames"] == 2 and report["global_step"] == 4
     assert created[-1] == ("toy", None, "test")
@@ -128,3 +129,6 @@ def test_evaluate_rebuilds_the_recipe_from_the_checkpoint(tmp_path, capsys):
     args = parse("evaluate", "--checkpoint", str(foreign), "--data", "toy")
     assert args.func(args, **FACTORIES) == 2
     assert "unknown recipe 'monodepth3'" in capsys.readouterr().err
+    args = parse("evaluate", "--checkpoint", str(checkpoint), "--data", "toy", "--num-workers", "0")
+    assert args.func(args, **FACTORIES) == 2  # the report exists: kept without --overwrite
+    assert "pass --overwrite" in capsys.readouterr().err

@@ -1,0 +1,296 @@
+"""``selfsup-depth evaluate`` (the depth protocol) and ``evaluate-pose`` (snippet ATE / RE).
+
+Both rebuild the recipe from the checkpoint (`selfsup_depth.prediction.load_recipe`), read the data
+at the recipe's training resolution one batch at a time, and write their reports next to the
+checkpoint unless told otherwise: ``evaluate`` a JSON report and a per-frame CSV, ``evaluate-pose``
+a JSON report, the trajectories as CSV and a PNG plot. Existing reports are kept unless
+``--overwrite`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+import sys
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from selfsup_depth import __version__
+
+__all__ = ["add_evaluate_parser", "add_evaluate_pose_parser", "run_evaluate", "run_evaluate_pose", "say"]
+
+logger = logging.getLogger(__name__)
+
+_EXIT_FAILED, _EXIT_USAGE = 1, 2
+
+
+def say(message: str, *, error: bool = False) -> None:
+    """Print a line for the user (rank 0 only, errors always), to stderr for errors."""
+    if error or os.environ.get("RANK", "0") == "0":
+        print(message, file=sys.stderr if error else sys.stdout, flush=True)
+
+
+def setup_logging() -> None:
+    """INFO logs on rank 0, warnings elsewhere (no-op when logging is already configured)."""
+    level = logging.INFO if os.environ.get("RANK", "0") == "0" else logging.WARNING
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def _parse_scaling(text: str) -> str | float:
+    if text in ("median", "none"):
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"--scaling: expected 'median', 'none' or a number, got {text!r}") from None
+
+
+def _parse_crop(text: str | None) -> tuple[int, int, int, int] | str | None:
+    if text is None:
+        return "default"
+    if text.lower() == "none":
+        return None
+    try:
+        x0, y0, x1, y1 = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--crop: expected 'none' or x0,y0,x1,y1 in pixels, got {text!r}") from None
+    return x0, y0, x1, y1
+
+
+def _common_arguments(parser: argparse.ArgumentParser, default_data: str) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a checkpoint written by 'selfsup-depth train'")
+    parser.add_argument("--recipe", help="fail unless the checkpoint comes from this recipe")
+    parser.add_argument("--data", default=default_data, help=f"dataset name (default: {default_data})")
+    parser.add_argument("--data-root", help="dataset folder (not needed for synthetic data)")
+    parser.add_argument("--batch-size", type=int, default=1, help="frames per forward pass (default: 1)")
+    parser.add_argument("--num-workers", type=int, default=2, help="DataLoader workers (default: 2)")
+    parser.add_argument("--device", help="cpu, cuda or cuda:N (default: CUDA when available)")
+    parser.add_argument("--output", help="JSON report (default: next to the checkpoint)")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing reports")
+    parser.add_argument("--synthetic-frames", type=int, help="frames per synthetic test sequence (default 24)")
+    parser.add_argument("--synthetic-sequences", type=int, help="synthetic test sequences (default 1)")
+
+
+def add_evaluate_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``evaluate`` to `subparsers`; the parsed namespace's ``func`` is :func:`run_evaluate`."""
+    parser = subparsers.add_parser(
+        "evaluate",
+        help="depth metrics of a checkpoint (Table 1 protocol)",
+        description="Predict at the training resolution, resize the disparity to the ground truth, invert, "
+        "mask min < gt < cap, median-scale per frame, clamp, and average the seven metrics over frames. "
+        "Datasets: scared, synthetic, servct, hamlyn, c3vd.",
+    )
+    _common_arguments(parser, "synthetic")
+    parser.add_argument("--split", default="test", help="split name or file (default: test)")
+    parser.add_argument("--min-depth", type=float, help="ground-truth floor (default: the dataset's protocol)")
+    parser.add_argument("--max-depth", type=float, help="depth cap (default: the dataset's, e.g. 150 mm for SCARED)")
+    parser.add_argument("--scaling", default="median", help="'median' (default), 'none' or a fixed factor")
+    parser.add_argument("--crop", help="'none' or x0,y0,x1,y1 of the stored frames (default: C3VD's box for c3vd)")
+    parser.add_argument("--servct-mask", default="noc", choices=("noc", "all"), help="SERV-CT occlusion mask")
+    parser.add_argument("--per-frame", help="per-frame CSV (default: the JSON report's name with .csv)")
+    parser.add_argument("--label", help="the method name in the printed table row (default: the recipe)")
+    parser.set_defaults(func=run_evaluate)
+    return parser
+
+
+def add_evaluate_pose_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``evaluate-pose`` to `subparsers`; the namespace's ``func`` is :func:`run_evaluate_pose`."""
+    parser = subparsers.add_parser(
+        "evaluate-pose",
+        help="5-frame snippet ATE and rotation error of a checkpoint's pose network",
+        description="Predict T_src_from_tgt for each consecutive pair, score every 5-frame snippet (ATE after "
+        "first-frame alignment and a least-squares scale, mean rotation error) and plot the scale-aligned "
+        "trajectories. Datasets: scared (--split sequence1 / sequence2), synthetic, sfm_clip, c3vd.",
+    )
+    _common_arguments(parser, "synthetic")
+    parser.add_argument("--split", default="test", help="split name or file (SCARED: sequence1, sequence2)")
+    parser.add_argument("--snippet-length", type=int, default=5, help="frames per snippet (default: 5)")
+    parser.add_argument("--plot", help="trajectory PNG (default: the JSON report's name with .png)")
+    parser.set_defaults(func=run_evaluate_pose)
+    return parser
+
+
+def _default_report(checkpoint: Path, kind: str, data: str, split: str) -> Path:
+    return checkpoint.with_name(f"{checkpoint.stem}_{kind}_{data}_{Path(split).stem}.json")
+
+
+def _check_free(paths: list[Path], overwrite: bool) -> None:
+    for path in paths:
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{str(path)!r} exists; pass --overwrite to replace it (or choose --output)")
+
+
+def _loader(dataset: Any, args: argparse.Namespace):
+    from torch.utils.data import DataLoader
+
+    if args.batch_size < 1 or args.num_workers < 0:
+        raise ValueError(f"--batch-size, --num-workers: expected >= 1 and >= 0, got {args.batch_size}, "
+                         f"{args.num_workers}")
+    return DataLoader(dataset, batch_size=args.batch_size, shuffle=False, num_workers=args.num_workers)
+
+
+def _device(args: argparse.Namespace):
+    import torch
+
+    return torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+
+
+def run_evaluate(
+    args: argparse.Namespace,
+    *,
+    recipes: Mapping[str, Any] | None = None,
+    create_recipe: Callable[..., Any] | None = None,
+    create_dataset: Callable[..., Any] | None = None,
+) -> int:
+    """Run ``selfsup-depth evaluate``; returns 0, 1 (the run failed) or 2 (a bad input).
+
+    Args:
+        args: the parsed arguments of :func:`add_evaluate_parser`.
+        recipes: ``{name: recipe class}`` (default ``selfsup_depth.recipes.RECIPES``).
+        create_recipe: ``create_recipe(name, config)``.
+        create_dataset: ``create_dataset(name, *, root, split, config) -> Dataset`` (default
+            `selfsup_depth.evaluation_data.depth_eval_dataset`, which reads the protocol's settings).
+    """
+    setup_logging()
+    try:
+        from selfsup_depth.config import write_config_json
+        from selfsup_depth.engine import move_to_device
+        from selfsup_depth.evaluation import (
+            PROTOCOLS,
+            evaluate_depth,
+            format_table3_row,
+            get_protocol,
+            write_per_frame_csv,
+        )
+        from selfsup_depth.prediction import load_recipe
+
+        checkpoint = Path(args.checkpoint)
+        output = Path(args.output) if args.output else _default_report(checkpoint, "eval", args.data, args.split)
+        per_frame = Path(args.per_frame) if args.per_frame else output.with_suffix(".csv")
+        _check_free([output, per_frame], args.overwrite)
+        recipe, state = load_recipe(checkpoint, recipe=args.recipe, recipes=recipes, create_recipe=create_recipe)
+        crop = _parse_crop(args.crop)
+        known = args.data if args.data in PROTOCOLS else "scared"  # injected datasets: the SCARED protocol
+        protocol = get_protocol(known, min_depth=args.min_depth, max_depth=args.max_depth,
+                                scaling=_parse_scaling(args.scaling))
+        if crop != "default":
+            protocol = dataclasses.replace(protocol, crop=crop)
+        if create_dataset is None:
+            from selfsup_depth.evaluation_data import depth_eval_dataset
+
+            dataset = depth_eval_dataset(args.data, root=args.data_root, split=args.split, config=recipe.config,
+                                         crop=protocol.crop, servct_mask=args.servct_mask,
+                                         synthetic_frames=args.synthetic_frames,
+                                         synthetic_sequences=args.synthetic_sequences)
+        else:
+            dataset = create_dataset(args.data, root=args.data_root, split=args.split, config=recipe.config)
+        device = _device(args)
+        recipe.to(device)
+        rows: list[dict[str, Any]] = []
+        metrics = evaluate_depth(
+            recipe, (move_to_device(batch, device) for batch in _loader(dataset, args)), device=device,
+            min_depth=protocol.min_depth, max_depth=protocol.max_depth, scaling=protocol.scaling, on_frame=rows.append,
+        )
+    except (ValueError, TypeError, FileNotFoundError, FileExistsError, ImportError) as err:
+        say(f"selfsup-depth evaluate: error: {err}", error=True)
+        return _EXIT_USAGE
+    except RuntimeError as err:
+        say(f"selfsup-depth evaluate: failed: {err}", error=True)
+        return _EXIT_FAILED
+    name = state["recipe"]
+    label = args.label or name
+    row = format_table3_row(f"{label} ({args.data}/{Path(args.split).stem})", metrics)
+    report = {
+        "checkpoint": str(checkpoint), "recipe": name, "global_step": state.get("global_step"),
+        "data": args.data, "data_root": args.data_root, "split": args.split,
+        "min_depth": protocol.min_depth, "max_depth": protocol.max_depth, "scaling": protocol.scaling,
+        "crop": protocol.crop, "protocol_source": protocol.source,
+        "metrics": metrics, "per_frame_csv": str(per_frame), "table3_row": row.splitlines()[-1],
+        "library_version": __version__,
+    }
+    write_per_frame_csv(rows, per_frame)
+    write_config_json(report, output)
+    say(row)
+    say(f"{metrics['num_frames']} frames ({metrics['num_skipped']} without valid ground truth); median ratio "
+        f"{metrics['scale_median']:.3f} (std {metrics['scale_std']:.3f}); report {output}, per frame {per_frame}")
+    return 0
+
+
+def run_evaluate_pose(
+    args: argparse.Namespace,
+    *,
+    recipes: Mapping[str, Any] | None = None,
+    create_recipe: Callable[..., Any] | None = None,
+    create_dataset: Callable[..., Any] | None = None,
+) -> int:
+    """Run ``selfsup-depth evaluate-pose``; returns 0, 1 (the run failed) or 2 (a bad input).
+
+    Factories as in :func:`run_evaluate`; the default dataset factory is
+    `selfsup_depth.evaluation_data.pose_eval_dataset`.
+    """
+    setup_logging()
+    try:
+        from selfsup_depth.config import write_config_json
+        from selfsup_depth.engine import move_to_device
+        from selfsup_depth.pose_evaluation import collect_trajectories, evaluate_pose, plot_trajectories
+        from selfsup_depth.prediction import load_recipe
+
+        checkpoint = Path(args.checkpoint)
+        output = Path(args.output) if args.output else _default_report(checkpoint, "pose", args.data, args.split)
+        plot = Path(args.plot) if args.plot else output.with_suffix(".png")
+        trajectory_csv = output.with_name(output.stem + "_trajectory.csv")
+        _check_free([output, plot, trajectory_csv], args.overwrite)
+        if args.snippet_length < 2:
+            raise ValueError(f"--snippet-length: expected an integer >= 2, got {args.snippet_length}")
+        recipe, state = load_recipe(checkpoint, recipe=args.recipe, recipes=recipes, create_recipe=create_recipe)
+        if create_dataset is None:
+            from selfsup_depth.evaluation_data import pose_eval_dataset
+
+            dataset = pose_eval_dataset(args.data, root=args.data_root, split=args.split, config=recipe.config,
+                                        synthetic_frames=args.synthetic_frames,
+                                        synthetic_sequences=args.synthetic_sequences)
+        else:
+            dataset = create_dataset(args.data, root=args.data_root, split=args.split, config=recipe.config)
+        device = _device(args)
+        recipe.to(device)
+        batches = (move_to_device(batch, device) for batch in _loader(dataset, args))
+        trajectories = collect_trajectories(recipe, batches, device=device)
+        metrics = evaluate_pose(trajectories, snippet_length=args.snippet_length)
+    except (ValueError, TypeError, FileNotFoundError, FileExistsError, ImportError) as err:
+        say(f"selfsup-depth evaluate-pose: error: {err}", error=True)
+        return _EXIT_USAGE
+    except RuntimeError as err:
+        say(f"selfsup-depth evaluate-pose: failed: {err}", error=True)
+        return _EXIT_FAILED
+    _write_trajectories(trajectories, trajectory_csv)
+    plot_trajectories(trajectories, plot)
+    report = {
+        "checkpoint": str(checkpoint), "recipe": state["recipe"], "global_step": state.get("global_step"),
+        "data": args.data, "data_root": args.data_root, "split": args.split, "snippet_length": args.snippet_length,
+        "metrics": metrics, "trajectories": [{"sequence": t.sequence, "first_frame": t.frames[0],
+                                             "num_frames": len(t.frames)} for t in trajectories],
+        "plot": str(plot), "trajectory_csv": str(trajectory_csv), "library_version": __version__,
+    }
+    write_config_json(report, output)
+    say(f"| {state['recipe']} ({args.data}/{Path(args.split).stem}) | ATE {metrics['ate_mean']:.4f} ± "
+        f"{metrics['ate_std']:.4f} | RE {metrics['re_mean']:.4f} ± {metrics['re_std']:.4f} rad |")
+    say(f"{metrics['num_snippets']} snippets over {metrics['num_trajectories']} trajectories; report {output}, "
+        f"plot {plot}")
+    return 0
+
+
+def _write_trajectories(trajectories: list, path: Path) -> Path:
+    """CSV of every trajectory: frame, ground-truth and scale-aligned predicted camera positions."""
+    from selfsup_depth._atomic import atomic_write
+    from selfsup_depth.pose_evaluation import align_trajectory
+
+    lines = ["sequence,frame,gt_x,gt_y,gt_z,pred_x,pred_y,pred_z,pred_scale"]
+    for trajectory in trajectories:
+        gt, pred, scale = align_trajectory(trajectory.gt_rel, trajectory.pred_rel)
+        for frame, g, p in zip(trajectory.frames, gt, pred, strict=True):
+            lines.append(",".join([trajectory.sequence, str(frame), *(f"{v:.6g}" for v in (*g, *p)), f"{scale:.6g}"]))
+    text = "\n".join(lines) + "\n"
+    return atomic_write(path, lambda handle: handle.write(text), binary=False)
