@@ -29,6 +29,7 @@ class ToyConfig(RecipeConfig):
     noise: float = 0.0  # input noise from the global RNG: resume must restore it
     nan_at_call: int = -1  # the losses() call (counted from 1) whose total is NaN
     nan_rank: int = -1  # under DDP: only this rank's loss is NaN (-1: every rank)
+    nan_grad_at_call: int = -1  # the losses() call whose total is finite but whose gradient is NaN
     sigterm_at_call: int = -1  # the losses() call during which the process sends itself SIGTERM
     sigterm_group: bool = False  # send it to the whole process group instead (DataLoader workers too)
 
@@ -70,6 +71,10 @@ class ToyRecipe(Recipe):
         rank = int(os.environ.get("RANK", "0"))
         if self.calls == self.config.nan_at_call and self.config.nan_rank in (-1, rank):
             total = total * float("nan")
+        if self.calls == self.config.nan_grad_at_call:
+            # sqrt at 0: the value gains 0, the gradient 0 * inf = NaN.
+            anchor = sum(p.sum() for p in self.parameters() if p.requires_grad)
+            total = total + (0.0 * anchor).clamp_min(0.0).sqrt()
         return total
 
     def losses(self, batch, outputs, phase="main"):

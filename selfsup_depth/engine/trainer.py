@@ -57,6 +57,13 @@ def _grad_norm(parameters: list[nn.Parameter]) -> torch.Tensor:
     return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.float()) for g in grads]))
 
 
+def _remove_stale_temporaries(folder: Path) -> None:
+    """Delete the half-written checkpoint files (``.latest.pt.*.tmp``) that a killed run left behind."""
+    for stale in sorted(folder.glob(".*.pt.*.tmp")):
+        logger.warning("removing %s: a checkpoint write that a killed run left unfinished", stale)
+        stale.unlink(missing_ok=True)
+
+
 class Trainer:
     """Trains a `Recipe` on a dataset of sample dicts; see the module docstring for the loop.
 
@@ -388,6 +395,8 @@ class Trainer:
         recipe.to(context.device)
         self._build_optimisers(context.device)
         resume_path = self._resolve_resume(resume)
+        if context.is_main:
+            _remove_stale_temporaries(self.run_dir / "checkpoints")
         position = self._load(resume_path) if resume_path is not None else Position()
         self.model = self._wrap(context)
         self.last_checkpoint: Path | None = None
