@@ -89,7 +89,8 @@ def depth_to_point_cloud(
         raise ValueError(f"colors: expected uint8 of shape ({H}, {W}, 3), got {colors.dtype} {colors.shape}")
     if mask is not None and mask.shape != (H, W):
         raise ValueError(f"mask: expected shape ({H}, {W}), got {mask.shape}")
-    points = backproject(torch.from_numpy(depth.astype(np.float32))[None, None], torch.from_numpy(_as_K(K)).float())
+    finite = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+    points = backproject(torch.from_numpy(finite)[None, None], torch.from_numpy(_as_K(K)).float())
     points = points[0].permute(1, 2, 0).numpy()  # (H, W, 3)
     keep = np.isfinite(depth) & (depth > 0)
     if max_depth is not None:
