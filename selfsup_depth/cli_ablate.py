@@ -24,17 +24,23 @@ from selfsup_depth._atomic import atomic_write
 
 __all__ = ["PAPER_TABLE2", "add_ablate_parser", "format_table2", "parse_ids", "run_ablate"]
 
-PAPER_TABLE2: dict[str, tuple[float, float, float, float, float]] = {
-    "1": (0.072, 0.696, 6.264, 0.103, 0.946),
-    "2": (0.065, 0.572, 5.730, 0.092, 0.962),
-    "3": (0.067, 0.587, 5.789, 0.094, 0.954),
-    "4": (0.064, 0.544, 5.556, 0.090, 0.963),
-    "5": (0.063, 0.537, 5.544, 0.089, 0.966),
-    "6": (0.061, 0.526, 5.499, 0.087, 0.968),
+_PAPER = {  # ID: epochs, DA, SS, NMF K (text of §3.3), Abs-Rel, Sq-Rel, RMSE (mm), RMSE-log, δ < 1.25
+    "1": (20, False, False, None, 0.072, 0.696, 6.264, 0.103, 0.946),
+    "2": (20, True, False, None, 0.065, 0.572, 5.730, 0.092, 0.962),
+    "3": (30, True, False, None, 0.067, 0.587, 5.789, 0.094, 0.954),
+    "4": (20, False, True, 4, 0.064, 0.544, 5.556, 0.090, 0.963),
+    "5": (20, True, True, 3, 0.063, 0.537, 5.544, 0.089, 0.966),
+    "6": (20, True, True, 4, 0.061, 0.526, 5.499, 0.087, 0.968),
 }
-"""The paper's Table 2 (SCARED, AF split): Abs-Rel, Sq-Rel, RMSE (mm), RMSE-log, δ < 1.25 per ID."""
 
 _METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
+
+PAPER_TABLE2: dict[str, dict] = {
+    key: {"id": key, "epochs": row[0], "da": row[1], "ss": row[2], "nmf_k": row[3],
+          "metrics": dict(zip(_METRICS, row[4:], strict=True))}
+    for key, row in _PAPER.items()
+}
+"""The paper's Table 2 (SCARED, AF split) as rows of :func:`format_table2`."""
 
 
 def parse_ids(text: str) -> list[str]:
@@ -187,9 +193,7 @@ def run_ablate(
     budget = ", ".join(f"{k} {v}" for k, v in (("max steps", args.max_steps), ("epochs", args.epochs),
                                                  ("epoch scale", args.epoch_scale), ("batch", args.batch_size))
                        if v is not None) or "the presets' full schedules"
-    paper = [{"id": i, "epochs": presets[i].get("epochs"), "da": presets[i].get("use_mask_augmentation"),
-              "ss": presets[i].get("use_semantic"), "nmf_k": presets[i].get("nmf_k", 4),
-              "metrics": dict(zip(_METRICS, PAPER_TABLE2[i], strict=True))} for i in ids if i in PAPER_TABLE2]
+    paper = [PAPER_TABLE2[i] for i in ids if i in PAPER_TABLE2]
     text = (f"# Table 2 ablation: recipe {args.recipe}, data {args.data}, evaluated on {args.eval_split}\n\n"
             f"Budget: {budget}. Epoch column: the epochs each ID was set to train.\n\n{format_table2(rows)}\n")
     if failed:
