@@ -78,10 +78,19 @@ def _depth_frames(x: torch.Tensor, name: str) -> torch.Tensor:
 
 
 def _median(values: torch.Tensor) -> torch.Tensor:
-    """Median of a non-empty 1-D tensor, averaging the two middle values as `np.median` does."""
-    ordered = torch.sort(values).values
-    mid = values.numel() // 2
-    return ordered[mid] if values.numel() % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
+    """Median of a non-empty 1-D tensor, averaging the two middle values as `np.median` does.
+
+    A selection, not a sort: `np.partition` on the CPU (a 1024x1280 frame in ~20 ms instead of
+    ~300 ms for `torch.sort`), `torch.kthvalue` elsewhere.
+    """
+    n, mid = values.numel(), values.numel() // 2
+    if values.device.type == "cpu":
+        kth = [mid] if n % 2 else [mid - 1, mid]
+        middle = np.partition(values.numpy(), kth)[kth]
+        return torch.tensor(float(middle.mean()), dtype=values.dtype)
+    if n % 2:
+        return torch.kthvalue(values, mid + 1).values
+    return 0.5 * (torch.kthvalue(values, mid).values + torch.kthvalue(values, mid + 1).values)
 
 
 def depth_metrics(
@@ -175,7 +184,8 @@ def depth_metrics(
         for frame, count in enumerate(num_valid.tolist()):
             if count:
                 keep = valid[frame]
-                scale[frame] = _median(gt_flat[frame][keep]) / _median(pred_flat[frame][keep])
+                pred_kept = pred_valid if num_frames == 1 else pred_flat[frame][keep]
+                scale[frame] = _median(gt_flat[frame][keep]) / _median(pred_kept)
     else:
         factor = 1.0 if scaling == "none" else float(scaling)
         scale = torch.full((num_frames,), factor, dtype=torch.float64, device=device)
