@@ -39,6 +39,8 @@ nav:
       - M-DASS: recipes/mdass.md
   - Guides:
       - Training: guides/training.md
+      - Evaluation: guides/evaluation.md
+      - Prediction and 3D: guides/prediction.md
   - API:
       - Geometry: api/geometry.md
       - Warping (Eq. 1): api/warp.md
