@@ -6,7 +6,8 @@
 Without ``--ply`` it renders one synthetic frame (fixed seed), back-projects its exact depth with
 its K (`selfsup_depth.pointcloud.depth_to_point_cloud`), writes and reads back the PLY that
 ``selfsup-depth predict --point-cloud`` would write, and shows the frame next to two views of the
-cloud (`selfsup_depth.pointcloud.render_point_cloud`). With ``--ply`` it renders that file instead.
+cloud (`selfsup_depth.pointcloud.render_point_cloud`), as a palette PNG. With ``--ply`` it renders that
+file instead.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from selfsup_depth.data.synthetic import SyntheticLumenDataset
 from selfsup_depth.pointcloud import depth_to_point_cloud, read_ply, render_point_cloud, write_ply
@@ -57,7 +59,7 @@ def main() -> None:
         tiles += views(cloud["points"], cloud["colors"])
     image = np.hstack([np.pad(t, ((4, 4), (4, 4), (0, 0)), constant_values=255) for t in tiles])
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(args.output, cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    Image.fromarray(image).quantize(colors=128, method=Image.Quantize.MEDIANCUT).save(args.output, optimize=True)
     print(f"wrote {args.output} ({image.shape[1]}x{image.shape[0]})")
 
 
