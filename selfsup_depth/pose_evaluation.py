@@ -215,7 +215,7 @@ def _panel(gt: np.ndarray, pred: np.ndarray, x_name: str, y_name: str, size: int
         cv2.polylines(panel, [pixels.reshape(-1, 1, 2)], False, colour, 2, cv2.LINE_AA)
         cv2.circle(panel, tuple(int(c) for c in pixels[0]), 4, colour, -1, cv2.LINE_AA)
     font = cv2.FONT_HERSHEY_SIMPLEX
-    cv2.putText(panel, f"{x_name} ->   {y_name} ^   (span {span:.3g})", (margin // 2, size - 6), font, 0.42,
+    cv2.putText(panel, f"across: {x_name}, up: {y_name} (span {span:.3g})", (margin // 2, size - 6), font, 0.42,
                 (90, 90, 90), 1, cv2.LINE_AA)
     cv2.putText(panel, "ground truth", (margin // 2 + 4, margin // 2 + 16), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(panel, "prediction (scaled)", (margin // 2 + 4, margin // 2 + 34), font, 0.45, (0, 128, 255), 1,
