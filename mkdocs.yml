@@ -52,4 +52,5 @@ nav:
   - Data:
       - Datasets: data/datasets.md
       - Synthetic lumen: data/synthetic.md
+  - Reliability: reliability.md
   - Benchmarks: benchmarks.md

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfsup_depth import augment, geometry, losses, metrics, segmentation, warp
+from selfsup_depth import augment, evaluation, geometry, losses, metrics, segmentation, warp
 from selfsup_depth import networks as nets
 from selfsup_depth.data import (
     SCAREDDataset,
@@ -77,6 +77,20 @@ def singular_K() -> torch.Tensor:
 
 def pose_rel(n: int = 4) -> torch.Tensor:
     return torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+
+
+class _ConstantDepth:
+    """A stand-in recipe for the evaluation rows: predicts the same depth everywhere."""
+
+    def __init__(self, value: float = 5.0) -> None:
+        self.value = value
+
+    def predict_depth(self, images: torch.Tensor) -> torch.Tensor:
+        return torch.full((images.shape[0], 1, *images.shape[-2:]), self.value)
+
+
+def _eval_batch(gt: float = 10.0) -> dict:
+    return {"color": {0: {0: img()}}, "depth_gt": torch.full((B, 1, 2 * H, 2 * W), gt)}
 
 
 def resnet18():
@@ -329,6 +343,13 @@ RAISES = [
     ("factory-split", lambda: create_dataset("synthetic", split="dev"), ValueError, "split"),
     ("factory-root", lambda: create_dataset("scared"), FileNotFoundError, "data_root"),
     ("synthetic-size", lambda: SyntheticTrainingDataset(1, 3, (0, 32)), ValueError, "size"),
+    # evaluation ------------------------------------------------------------------------------------
+    ("eval-protocol", lambda: evaluation.get_protocol("kitti"), ValueError, "data"),
+    ("eval-resize-not-tensor", lambda: evaluation.resize_depth(np.ones((1, 1, 4, 4)), (8, 8)), ValueError, "depth"),
+    ("eval-resize-shape", lambda: evaluation.resize_depth(torch.ones(1, 2, 4, 4), (8, 8)), ValueError, "depth"),
+    ("eval-no-gt", lambda: evaluation.evaluate_depth(_ConstantDepth(), [{"color": {0: {0: img()}}}]), ValueError, "depth_gt"),
+    ("eval-nan-prediction", lambda: evaluation.evaluate_depth(_ConstantDepth(NAN), [_eval_batch()]), ValueError, "pred"),
+    ("eval-no-valid-frame", lambda: evaluation.evaluate_depth(_ConstantDepth(), [_eval_batch(gt=0.0)]), ValueError, "no frame"),
 ]
 
 
@@ -396,6 +417,9 @@ HANDLED = [
                                                                        generator=torch.Generator().manual_seed(0)),
      lambda r: _finite(r.segmentation)),
     ("occl-empty-batch", lambda: augment.occlusion_mask(img(b=0)), lambda r: r[0].shape == (0, 3, H, W)),
+    ("eval-zero-depth-resized-finite", lambda: evaluation.resize_depth(torch.zeros(1, 1, 4, 4), (8, 8)), lambda r: _finite(r)),
+    ("eval-constant-depth-scaled-exactly", lambda: evaluation.evaluate_depth(_ConstantDepth(), [_eval_batch()]),
+     lambda r: r["num_frames"] == B and r["abs_rel"] == 0.0 and r["scale_median"] == 2.0),
     ("split-dot-components-normalised", lambda: parse_split_lines(["./dataset1//keyframe1/. 3 l"]),
      lambda r: r[0].folder == "dataset1/keyframe1"),
 ]

@@ -297,3 +297,22 @@ def test_a_config_file_is_data_never_code(tmp_path):
     as_text = tmp_path / "config.json"
     as_text.write_text('{"run_dir": "__import__(\'os\').getcwd()"}')
     assert load_config_file(as_text) == {"run_dir": "__import__('os').getcwd()"}  # kept as a string
+
+
+# -- long run -------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_a_long_toy_run_neither_leaks_memory_nor_slows_down(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(TESTS.parent / "bench"))
+    from long_run import long_run
+
+    steps = 2000
+    recipe = make_recipe(epochs=10**4)
+    config = fault_config(tmp_path, max_steps=steps, checkpoint_every=500, log_every=100)
+    out = long_run(Trainer(recipe, ToyDataset(n=SAMPLES), config), steps)
+    assert len(out["window_medians_s"]) == steps // 100 and out["skipped_steps"] == 0
+    assert out["rss_growth_mib"] < 32.0, out["rss_mib"]
+    # Three windows at each end, so that one window slowed by another job on a shared machine does not decide.
+    medians = out["window_medians_s"]
+    assert sorted(medians[-3:])[1] < 1.5 * sorted(medians[:3])[1], medians
