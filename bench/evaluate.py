@@ -9,7 +9,7 @@ Evaluation (the protocol's own cost, the network left out: a fixed 256x320 predi
 
 Both report frames per second (median of per-frame times) and agree on every metric to the printed
 tolerance. Memory: the process's peak resident size after `--frames` frames and after five times as
-many in a second run (flat when nothing is kept per frame), and tracemalloc's peak of the NumPy-side allocations.
+many, twice (flat when nothing is kept per frame), and tracemalloc's peak of the NumPy-side allocations.
 
 Prediction: `DepthPredictor.depth` (resize the 1024x1280 input to 256x320, ResNet-18 depth network,
 resize the disparity back) and the bare `recipe.predict_depth` on a 256x320 tensor, frames per second.
@@ -130,6 +130,7 @@ def main() -> None:
     rss_start = peak_rss_mb()
     rss_few = streamed_rss(args.frames)
     rss_many = streamed_rss(5 * args.frames)
+    rss_again = streamed_rss(5 * args.frames)
     frames = list(make_frames(args.frames))
     tracemalloc.start()
     ours, our_rows = time_ours(frames)
@@ -146,7 +147,8 @@ def main() -> None:
           f"(median {1e3 * statistics.median(peer):.1f} ms/frame)")
     print(f"  largest relative difference over the 7 metrics and {args.frames} frames: {worst:.2e}")
     print(f"  peak RSS: {rss_start:.0f} MB at start, {rss_few:.0f} MB after {args.frames} streamed frames, "
-          f"{rss_many:.0f} MB after a run of {5 * args.frames}; one ground-truth frame is "
+          f"{rss_many:.0f} MB after a run of {5 * args.frames}, {rss_again:.0f} MB after another; "
+          f"one ground-truth frame is "
           f"{GT_SIZE[0] * GT_SIZE[1] * 4 / 2**20:.1f} MB (float32)")
     print(f"  tracemalloc peak while timing ours (NumPy side, frames pre-made): {ours_traced:.1f} MB")
 
