@@ -127,16 +127,18 @@ def run_case(name: str, batch: int, n: int, m: int, repeats: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=None, help="threads for torch and numpy's BLAS")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="threads for torch and numpy's BLAS alike (default: torch's default)")  # fmt: skip
     parser.add_argument("--cases", default="0,1,2", help="which cases to run (0: 15360x256, 1: 61440x512, 2: batch)")
     args = parser.parse_args()
     import sklearn
 
-    if args.threads is not None:
-        from threadpoolctl import threadpool_limits
+    # Both sides get the same number of threads: torch's (MKL's) and numpy's BLAS (OpenBLAS) pools.
+    from threadpoolctl import threadpool_limits
 
-        torch.set_num_threads(args.threads)
-        threadpool_limits(args.threads)
+    threads = args.threads if args.threads is not None else torch.get_num_threads()
+    torch.set_num_threads(threads)
+    threadpool_limits(threads)
 
     print(f"CPU: {cpu_model()}, {torch.get_num_threads()} torch threads; BLAS: {blas_info()}")
     print(f"torch {torch.__version__}, scikit-learn {sklearn.__version__}, numpy {np.__version__}, "

@@ -11,10 +11,10 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from selfsup_depth import segmentation
 from selfsup_depth.segmentation import (
     METHODS,
     NMFClusterer,
+    factorization,
     nmf,
     nmf_segment,
     one_hot_labels,
@@ -207,7 +207,7 @@ def test_split_reduction_matches_plain_product(monkeypatch):
         torch.rand(1, 4097, 17, generator=g, dtype=torch.float64),
     )
     monkeypatch.setattr(torch, "get_num_threads", lambda: 3)
-    torch.testing.assert_close(segmentation._pt_v(P, V), P.mT @ V)
+    torch.testing.assert_close(factorization._pt_v(P, V), P.mT @ V)
 
 
 # ------------------------------------------------------------------------------------- degenerate
@@ -246,7 +246,7 @@ def test_non_finite_factors_are_restarted(caplog):
 
 
 def test_persistent_non_finite_factors_raise(monkeypatch):
-    monkeypatch.setattr(segmentation, "_step", lambda V, P, Q, *args: P.fill_(float("nan")))
+    monkeypatch.setattr(factorization, "_step", lambda V, P, Q, *args: P.fill_(float("nan")))
     with pytest.raises(RuntimeError, match="non-finite"):
         nmf(torch.rand(10, 4), 2, iters=3)
 
