@@ -163,11 +163,15 @@ class AFSfMLearner(Monodepth2):
             out = self.appearance(batch)
         out.update(self._transform_side(batch, out))
         target = batch["color_aug"][0][0]
-        disps = self.predict_disparities(target)
+        disps = self.target_disparities(batch, out)
         depths = self.full_resolution_depths(disps, tuple(target.shape[-2:]))
         poses = {f: self.predict_pose(batch, f) for f in self.source_ids()}
         out.update({"disp": disps, "depth": depths, "T_src_from_tgt": poses, **self.warp_sources(batch, depths, poses)})
         return out
+
+    def target_disparities(self, batch: dict[str, Any], out: dict[str, Any]) -> dict[int, torch.Tensor]:
+        """The target's disparities per scale (a hook: M-DASS adds the masked target to the same pass)."""
+        return self.predict_disparities(batch["color_aug"][0][0])
 
     def _transform_side(self, batch: dict[str, Any], flow_side: dict[str, Any]) -> dict[str, Any]:
         target = batch["color"][0][0]

@@ -15,6 +15,8 @@ Choices the paper leaves open (each a config field, documented on the recipe pag
 - DepthNet sees the masked target alone (`DepthNet` is a single-image network, as in
   AF-SfMLearner); the paper's "concatenated with the source frame" is read as the usual pairing of
   the masked target with its sources in the pose and reprojection branches;
+- the unmasked and the masked target go through DepthNet in one batch (``da_joint_forward``), so
+  batch normalisation uses the same statistics for both;
 - the pseudo-label is the unmasked prediction at the same scale (``da_pseudo_label="unmasked"``);
 - Eq. 2 is an L1 on depth in mm averaged over the keep mask, weighted ``da_weight = 0.01``;
 - VGG-19 features up to relu5_4 of the frames downsampled by ``vgg_downsample = 2`` (at 256x320 the
@@ -53,6 +55,7 @@ class MDASSConfig(AFSfMLearnerConfig):
     mask_fill: str = "constant"
     da_weight: float = 0.01
     da_pseudo_label: str = "unmasked"
+    da_joint_forward: bool = True
     use_semantic: bool = True
     nmf_k: int = 4
     nmf_method: str = "ding"
@@ -131,23 +134,34 @@ class MDASS(AFSfMLearner):
         full = upsample_segmentation(segmentation.flatten(0, 1), (H, W)).reshape(B, N, -1, H, W)
         return {f: full[:, i] for i, f in enumerate(frame_ids)}
 
+    def target_disparities(self, batch: dict[str, Any], out: dict[str, Any]) -> dict[int, torch.Tensor]:
+        """The target's disparities; with DA on, also the masked target's (stored in `out`).
+
+        With ``da_joint_forward`` the unmasked and masked targets go through DepthNet as one batch,
+        so that batch normalisation sees both in the same statistics; otherwise two passes.
+        """
+        cfg = self.config
+        target = batch["color_aug"][0][0]
+        if not cfg.use_mask_augmentation:
+            return self.predict_disparities(target)
+        masked, keep = occlusion_mask(
+            target, size=cfg.mask_size, count=cfg.mask_count, fill=cfg.mask_fill, generator=_seeded_generator()
+        )
+        if cfg.da_joint_forward:
+            joint = self.predict_disparities(torch.cat([target, masked]))
+            disps = {s: d[: len(target)] for s, d in joint.items()}
+            masked_disps = {s: d[len(target) :] for s, d in joint.items()}
+        else:
+            disps, masked_disps = self.predict_disparities(target), self.predict_disparities(masked)
+        out["masked_target"], out["keep_mask"], out["masked_disp"] = masked, keep, masked_disps
+        out["masked_depth"] = self.full_resolution_depths(masked_disps, tuple(masked.shape[-2:]))
+        return disps
+
     def forward(self, batch: dict[str, Any], phase: str = "main") -> dict[str, Any]:
         out = super().forward(batch, phase)
         if phase != "main":
             return out
         cfg = self.config
-        if cfg.use_mask_augmentation:
-            masked, keep = occlusion_mask(
-                batch["color_aug"][0][0],
-                size=cfg.mask_size,
-                count=cfg.mask_count,
-                fill=cfg.mask_fill,
-                generator=_seeded_generator(),
-            )
-            masked_disps = self.predict_disparities(masked)
-            out["masked_target"], out["keep_mask"] = masked, keep
-            out["masked_disp"] = masked_disps
-            out["masked_depth"] = self.full_resolution_depths(masked_disps, tuple(masked.shape[-2:]))
         if cfg.use_semantic:
             out["segmentation"] = self.semantic_pseudo_labels(batch)
         return out

@@ -1,0 +1,182 @@
+"""What the three SCARED examples share: data, training, the before/after table and the pictures.
+
+`mdass_scared.py`, `monodepth2_scared.py` and `af_sfmlearner_scared.py` call :func:`main` with
+their recipe. Without `--data-root`, a small synthetic dataset in the SCARED AF layout is rendered
+once into a cache folder (``$XDG_CACHE_HOME/selfsup_depth``, else ``~/.cache/selfsup_depth``) and
+read back with the SCARED loader, exactly as a real SCARED folder would be: the last sequence is
+the held-out test set. With `--data-root` the recipe's published settings are used unchanged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from selfsup_depth._atomic import atomic_write_bytes
+from selfsup_depth.data import create_dataset
+from selfsup_depth.data.synthetic_scared import write_scared
+from selfsup_depth.engine import TrainerConfig, train
+from selfsup_depth.evaluation import evaluate_depth
+from selfsup_depth.metrics import DEPTH_METRIC_NAMES
+from selfsup_depth.recipes import create_recipe
+
+# The synthetic default: small enough that M-DASS trains in a few minutes on 2 CPU cores.
+DEMO_SETTINGS = {"height": 64, "width": 96, "batch_size": 8, "learning_rate": 1e-4, "scheduler_step_size": 1000}
+DEMO_DATA = {"sequences": 6, "frames": 24, "seed": 0}
+NAMES = {"mdass": "M-DASS", "af_sfmlearner": "AF-SfMLearner", "monodepth2": "Monodepth2"}
+
+
+def parse_args(recipe: str, default_steps: int, argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=f"Train and evaluate {NAMES[recipe]} on SCARED or synthetic data.")
+    parser.add_argument("--data-root", type=Path, help="SCARED folder in the AF layout (default: synthetic data)")
+    parser.add_argument("--run-dir", type=Path, default=Path(f"runs/{recipe}_demo"))
+    parser.add_argument("--steps", type=int, default=default_steps, help="training steps on the synthetic default")
+    parser.add_argument("--size", default=None, help="HEIGHTxWIDTH on the synthetic default (default 64x96)")
+    parser.add_argument("--cache-dir", type=Path, help="where the synthetic SCARED layout is rendered")
+    parser.add_argument("--sequences", type=int, default=DEMO_DATA["sequences"],
+                        help="synthetic sequences (the last is the test set, the one before validation)")
+    parser.add_argument("--frames", type=int, default=DEMO_DATA["frames"], help="frames per synthetic sequence")
+    parser.add_argument("--batch-size", type=int, default=DEMO_SETTINGS["batch_size"],
+                        help="batch size on the synthetic default")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's choice)")
+    if recipe == "mdass":
+        parser.add_argument("--preset", default="6", help="Table 2 ablation ID (6 = full M-DASS)")
+        parser.add_argument("--baselines", action="store_true", help="also train Monodepth2 and AF-SfMLearner")
+    args = parser.parse_args(argv)
+    for flag, value, low in (("--steps", args.steps, 1), ("--sequences", args.sequences, 3),
+                             ("--frames", args.frames, 3), ("--batch-size", args.batch_size, 1)):
+        if value < low:
+            parser.error(f"{flag}: expected an integer >= {low}, got {value}")
+    if args.size is not None:
+        try:
+            args.size = tuple(int(v) for v in args.size.lower().split("x"))
+            assert len(args.size) == 2
+        except (ValueError, AssertionError):
+            parser.error(f"--size: expected HEIGHTxWIDTH such as 64x96, got {args.size!r}")
+    return args
+
+
+def cache_root(args: argparse.Namespace) -> Path:
+    if args.cache_dir is not None:
+        return args.cache_dir
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "selfsup_depth"
+
+
+def synthetic_scared(args: argparse.Namespace, size: tuple[int, int]) -> Path:
+    """The synthetic SCARED-layout folder for `size`, rendered on first use (atomically)."""
+    n, m, seed = args.sequences, args.frames, DEMO_DATA["seed"]
+    root = cache_root(args) / f"synthetic_scared_{size[0]}x{size[1]}_{n}x{m}_seed{seed}"
+    if not (root / "splits" / "test_files.txt").is_file():
+        print(f"rendering {n} synthetic sequences of {m} frames into {root}")
+        root.parent.mkdir(parents=True, exist_ok=True)
+        write_scared(root, n, m, size, seed=seed, overwrite=root.exists())
+    return root
+
+
+def write_png(path: Path, image_bgr: np.ndarray) -> None:
+    ok, encoded = cv2.imencode(".png", image_bgr)
+    if not ok:
+        raise OSError(f"could not encode {path}")
+    atomic_write_bytes(path, encoded.tobytes())
+
+
+def colour(depth: torch.Tensor, low: float, high: float) -> np.ndarray:
+    scaled = ((depth - low) / max(high - low, 1e-6)).clamp(0, 1).numpy()
+    return cv2.applyColorMap((255 * (1 - scaled)).astype(np.uint8), cv2.COLORMAP_MAGMA)
+
+
+def save_pictures(recipes: dict[str, torch.nn.Module], dataset, path: Path, count: int = 4) -> Path:
+    """Rows of input | one median-scaled prediction per recipe | ground truth, one colour range per row."""
+    rows = []
+    for index in np.linspace(0, len(dataset) - 1, count).astype(int):
+        sample = dataset[int(index)]
+        image, gt = sample["color"][0][0], sample["depth_gt"][0]
+        valid = gt > 0
+        low, high = float(gt[valid].min()), float(gt[valid].max())
+        tiles = [(image.permute(1, 2, 0).numpy()[..., ::-1] * 255).astype(np.uint8)]
+        for recipe in recipes.values():
+            recipe.eval()
+            pred = recipe.predict_depth(image[None])[0, 0]
+            pred = torch.nn.functional.interpolate(pred[None, None], size=gt.shape, mode="bilinear")[0, 0]
+            tiles.append(colour(pred * (gt[valid].median() / pred[valid].median()), low, high))
+        tiles.append(colour(gt, low, high))
+        tiles = [cv2.resize(t, (gt.shape[1], gt.shape[0])) for t in tiles]
+        rows.append(np.concatenate(tiles, axis=1))
+    write_png(path, np.concatenate(rows, axis=0))
+    return path
+
+
+def table(results: dict[str, dict]) -> str:
+    lines = ["| model | " + " | ".join(DEPTH_METRIC_NAMES) + " | frames |"]
+    lines.append("| --- " * (len(DEPTH_METRIC_NAMES) + 2) + "|")
+    for label, metrics in results.items():
+        values = " | ".join(f"{metrics[k]:.4f}" for k in DEPTH_METRIC_NAMES)
+        lines.append(f"| {label} | {values} | {metrics['num_frames']} |")
+    return "\n".join(lines)
+
+
+def main(recipe_name: str, default_steps: int, argv: list[str] | None = None) -> dict[str, dict]:
+    args = parse_args(recipe_name, default_steps, argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    preset = getattr(args, "preset", None)
+    runs = [(recipe_name, preset)]
+    if getattr(args, "baselines", False):
+        runs += [("af_sfmlearner", None), ("monodepth2", None)]
+    if args.data_root is None:
+        settings = {**DEMO_SETTINGS, "batch_size": args.batch_size}
+        if args.size is not None:
+            settings["height"], settings["width"] = args.size
+        root, max_steps = synthetic_scared(args, (settings["height"], settings["width"])), args.steps
+        print(f"synthetic lumen at {settings['height']}x{settings['width']}: {args.steps} steps of batch "
+              f"{settings['batch_size']}; the last sequence is held out for testing")
+    else:
+        settings, root, max_steps = {}, args.data_root, None
+        print(f"SCARED at {root} with the published settings")
+
+    args.run_dir.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict] = {}
+    trained: dict[str, torch.nn.Module] = {}
+    for name, run_preset in runs:
+        torch.manual_seed(args.seed)
+        recipe = create_recipe(name, preset=run_preset, overrides=settings)
+        train_data = create_dataset("scared", root=root, split="train", config=recipe.config)
+        test_data = create_dataset("scared", root=root, split="test", config=recipe.config)
+        test_loader = torch.utils.data.DataLoader(test_data, batch_size=8, shuffle=False, num_workers=0)
+        label = NAMES[name] if run_preset is None or name != "mdass" else f"M-DASS (preset {run_preset})"
+        if not results:
+            results[f"{label} untrained"] = evaluate_depth(recipe, test_loader)
+        start = time.perf_counter()
+        trainer = TrainerConfig(
+            run_dir=str(args.run_dir / name), max_steps=max_steps, num_workers=0, seed=args.seed,
+            checkpoint_every=0, progress=True, log_every=10,
+        )
+        train(recipe, train_data, trainer)
+        minutes = (time.perf_counter() - start) / 60
+        results[f"{label} trained"] = evaluate_depth(recipe, test_loader)
+        print(f"{label}: trained in {minutes:.1f} min, held-out abs_rel "
+              f"{results[f'{label} trained']['abs_rel']:.4f}")
+        trained[label] = recipe
+
+    print("\nTable 1 metrics on held-out frames (median scaling, cap 150 mm):\n")
+    print(table(results))
+    picture = save_pictures(trained, test_data, args.run_dir / "predictions.png")
+    print(f"\nsaved {picture} (input | " + " | ".join(trained) + " | ground truth)")
+    summary = args.run_dir / "results.json"
+    atomic_write_bytes(summary, json.dumps(results, indent=2).encode())
+    print(f"wrote {summary}")
+    return results
+
+
+if __name__ == "__main__":
+    sys.exit("run mdass_scared.py, monodepth2_scared.py or af_sfmlearner_scared.py")
