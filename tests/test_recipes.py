@@ -184,3 +184,27 @@ def test_predict_depth_is_in_range():
 def test_bad_recipe_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         create_recipe(**kwargs)
+
+
+def test_da_joint_forward_is_one_depth_pass_with_the_same_outputs_as_two():
+    """Joint (one batch of 2B) and separate DepthNet passes agree where batch norm uses running statistics."""
+    overrides = {**TINY, "use_semantic": False}
+    torch.manual_seed(0)
+    joint = create_recipe("mdass", overrides={**overrides, "da_joint_forward": True})
+    separate = create_recipe("mdass", overrides={**overrides, "da_joint_forward": False})
+    separate.load_state_dict(joint.state_dict())
+    batch = make_batch(2)
+    calls = []
+    joint.networks["depth"].register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
+    outputs = {}
+    for name, recipe in (("joint", joint), ("separate", separate)):
+        recipe.eval()  # running statistics: the two ways must then compute the same thing
+        torch.manual_seed(3)  # the same mask placement
+        with torch.no_grad():
+            outputs[name] = recipe(batch, "main")
+    assert calls == [4]  # target and masked target together
+    for key in ("disp", "masked_disp", "masked_depth"):
+        for s in TINY["scales"]:
+            torch.testing.assert_close(outputs["joint"][key][s], outputs["separate"][key][s], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(outputs["joint"]["keep_mask"], outputs["separate"]["keep_mask"])
+    assert outputs["joint"]["keep_mask"].min() == 0  # a rectangle was masked
