@@ -37,6 +37,7 @@ nav:
       - Monodepth2: recipes/monodepth2.md
       - AF-SfMLearner: recipes/af_sfmlearner.md
       - M-DASS: recipes/mdass.md
+      - Ablation (Table 2): recipes/ablation.md
   - Guides:
       - Training: guides/training.md
       - Evaluation: guides/evaluation.md
