@@ -61,7 +61,9 @@ def _item(value: Any, j: int) -> Any:
 
 
 @torch.no_grad()
-def collect_trajectories(recipe: Any, batches: Iterable[Mapping[str, Any]], *, device: torch.device | str = "cpu"):
+def collect_trajectories(
+    recipe: Any, batches: Iterable[Mapping[str, Any]], *, device: torch.device | str = "cpu"
+) -> list[Trajectory]:
     """Predict ``T_src_from_tgt[-1]`` for every pair and group the pairs into trajectories.
 
     Args:
