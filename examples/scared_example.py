@@ -3,8 +3,9 @@
 `mdass_scared.py`, `monodepth2_scared.py` and `af_sfmlearner_scared.py` call :func:`main` with
 their recipe. Without `--data-root`, a small synthetic dataset in the SCARED AF layout is rendered
 once into a cache folder (``$XDG_CACHE_HOME/selfsup_depth``, else ``~/.cache/selfsup_depth``) and
-read back with the SCARED loader, exactly as a real SCARED folder would be: the last sequence is
-the held-out test set. With `--data-root` the recipe's published settings are used unchanged.
+read back with the SCARED loader, exactly as a real SCARED folder would be: the last three of its
+eight sequences are the held-out test set, the one before them validation, the first four train.
+With `--data-root` the recipe's published settings are used unchanged.
 """
 
 from __future__ import annotations
@@ -29,8 +30,8 @@ from selfsup_depth.metrics import DEPTH_METRIC_NAMES
 from selfsup_depth.recipes import create_recipe
 
 # The synthetic default: small enough that M-DASS trains in a few minutes on 2 CPU cores.
-DEMO_SETTINGS = {"height": 64, "width": 96, "batch_size": 8, "learning_rate": 1e-4, "scheduler_step_size": 1000}
-DEMO_DATA = {"sequences": 6, "frames": 24, "seed": 0}
+DEMO_SETTINGS = {"height": 64, "width": 96, "batch_size": 4, "learning_rate": 2e-4, "scheduler_step_size": 1000}
+DEMO_DATA = {"sequences": 8, "frames": 24, "seed": 0, "test_sequences": 3}  # train 4, val 1, test 3
 NAMES = {"mdass": "M-DASS", "af_sfmlearner": "AF-SfMLearner", "monodepth2": "Monodepth2"}
 
 
@@ -42,7 +43,7 @@ def parse_args(recipe: str, default_steps: int, argv: list[str] | None = None) -
     parser.add_argument("--size", default=None, help="HEIGHTxWIDTH on the synthetic default (default 64x96)")
     parser.add_argument("--cache-dir", type=Path, help="where the synthetic SCARED layout is rendered")
     parser.add_argument("--sequences", type=int, default=DEMO_DATA["sequences"],
-                        help="synthetic sequences (the last is the test set, the one before validation)")
+                        help="synthetic sequences (the last 3, or fewer, are the test set, the one before validation)")
     parser.add_argument("--frames", type=int, default=DEMO_DATA["frames"], help="frames per synthetic sequence")
     parser.add_argument("--batch-size", type=int, default=DEMO_SETTINGS["batch_size"],
                         help="batch size on the synthetic default")
@@ -75,11 +76,12 @@ def cache_root(args: argparse.Namespace) -> Path:
 def synthetic_scared(args: argparse.Namespace, size: tuple[int, int]) -> Path:
     """The synthetic SCARED-layout folder for `size`, rendered on first use (atomically)."""
     n, m, seed = args.sequences, args.frames, DEMO_DATA["seed"]
-    root = cache_root(args) / f"synthetic_scared_{size[0]}x{size[1]}_{n}x{m}_seed{seed}"
+    n_test = max(1, min(DEMO_DATA["test_sequences"], n - 2))
+    root = cache_root(args) / f"synthetic_scared_{size[0]}x{size[1]}_{n}x{m}_test{n_test}_seed{seed}"
     if not (root / "splits" / "test_files.txt").is_file():
         print(f"rendering {n} synthetic sequences of {m} frames into {root}")
         root.parent.mkdir(parents=True, exist_ok=True)
-        write_scared(root, n, m, size, seed=seed, overwrite=root.exists())
+        write_scared(root, n, m, size, seed=seed, overwrite=root.exists(), test_sequences=n_test)
     return root
 
 
@@ -139,7 +141,7 @@ def main(recipe_name: str, default_steps: int, argv: list[str] | None = None) ->
             settings["height"], settings["width"] = args.size
         root, max_steps = synthetic_scared(args, (settings["height"], settings["width"])), args.steps
         print(f"synthetic lumen at {settings['height']}x{settings['width']}: {args.steps} steps of batch "
-              f"{settings['batch_size']}; the last sequence is held out for testing")
+              f"{settings['batch_size']}; the last sequences are held out for testing")
     else:
         settings, root, max_steps = {}, args.data_root, None
         print(f"SCARED at {root} with the published settings")

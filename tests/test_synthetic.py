@@ -353,6 +353,16 @@ def test_write_scared_splits_for_many_sequences(tmp_path):
     assert folders == {"train": ["dataset1/keyframe1", "dataset2/keyframe1"], "val": ["dataset3/keyframe1"],
                        "test": ["dataset4/keyframe1"]}  # fmt: skip
     assert lines["test"] == [f"dataset4/keyframe1\t{k}\tl" for k in (2, 3, 4)]
+    lines = synthetic_scared._split_lines(6, 5, test_sequences=3)
+    folders = {name: sorted({line.split()[0][:8] for line in ls}) for name, ls in lines.items()}
+    assert folders == {"train": ["dataset1", "dataset2"], "val": ["dataset3"],
+                       "test": ["dataset4", "dataset5", "dataset6"]}  # fmt: skip
+
+
+def test_write_scared_refuses_a_test_split_that_leaves_no_train_or_val(tmp_path):
+    with pytest.raises(ValueError, match=r"test_sequences: expected at most num_sequences - 2 = 2 .* got 3"):
+        write_scared(tmp_path / "out", 4, 3, (16, 20), test_sequences=3)
+    assert not (tmp_path / "out").exists()
 
 
 def test_write_scared_is_atomic(tmp_path, monkeypatch):

@@ -30,7 +30,7 @@ root/
   images), zero distortion and `R = I`, `T = 0`.
 - **Splits.** Every frame with both neighbours (`2..M-1`), side `l`, tab-separated. With one
   sequence all three splits use it; with two, train uses the first and val = test the second;
-  with more, test is the last sequence, val the one before, train the others.
+  with more, test is the last sequence (the last `test_sequences`), val the one before, train the others.
 - **Atomic.** Everything is written into a temporary folder next to `root`, which is renamed to
   `root` at the end; on any error it is removed, so a failure leaves nothing half-written.
 """
@@ -112,14 +112,15 @@ def scene_points(depth: torch.Tensor, K: torch.Tensor) -> np.ndarray:
     return points
 
 
-def _split_lines(num_sequences: int, num_frames: int) -> dict[str, list[str]]:
+def _split_lines(num_sequences: int, num_frames: int, test_sequences: int = 1) -> dict[str, list[str]]:
     folders = [f"dataset{s + 1}/keyframe1" for s in range(num_sequences)]
     if num_sequences == 1:
         parts = {"train": folders, "val": folders, "test": folders}
     elif num_sequences == 2:
         parts = {"train": folders[:1], "val": folders[1:], "test": folders[1:]}
     else:
-        parts = {"train": folders[:-2], "val": folders[-2:-1], "test": folders[-1:]}
+        n = test_sequences
+        parts = {"train": folders[: -n - 1], "val": folders[-n - 1 : -n], "test": folders[-n:]}
     return {
         name: [f"{folder}\t{frame}\tl" for folder in chosen for frame in range(2, num_frames)]
         for name, chosen in parts.items()
@@ -157,6 +158,7 @@ def write_scared(
     *,
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    test_sequences: int = 1,
 ) -> Path:
     """Render `num_sequences` synthetic sequences and write them in the SCARED AF layout at `root`.
 
@@ -173,6 +175,8 @@ def write_scared(
         config: :class:`~selfsup_depth.data.synthetic.LumenConfig`; `None` for the defaults.
         overwrite: replace an existing `root` (only once the new one is complete).
         progress: called as `progress(frames_done, frames_total)` after each frame.
+        test_sequences: with 3 or more sequences, how many of the last ones form the test split
+            (the one before them is validation, the rest train); at most ``num_sequences - 2``.
 
     Returns:
         `root` as a `Path`.
@@ -194,6 +198,12 @@ def write_scared(
     num_frames = _check_int(num_frames, "num_frames", 3)
     height, width = _check_size(size)
     seed = _check_int(seed, "seed", 0)
+    test_sequences = _check_int(test_sequences, "test_sequences", 1)
+    if num_sequences >= 3 and test_sequences > num_sequences - 2:
+        raise ValueError(
+            f"test_sequences: expected at most num_sequences - 2 = {num_sequences - 2} (one sequence each "
+            f"for train and val), got {test_sequences}"
+        )
     config = _check_config(config)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress: expected a callable or None, got {type(progress).__name__}")
@@ -218,7 +228,7 @@ def write_scared(
                 if progress is not None:
                     progress(done, total)
         (tmp / "splits").mkdir()
-        for name, lines in _split_lines(num_sequences, num_frames).items():
+        for name, lines in _split_lines(num_sequences, num_frames, test_sequences).items():
             (tmp / "splits" / f"{name}_files.txt").write_text("".join(line + "\n" for line in lines))
         info = {
             "generator": f"selfsup_depth {__version__} synthetic lumen",
