@@ -163,7 +163,10 @@ def main(recipe_name: str, default_steps: int, argv: list[str] | None = None) ->
             run_dir=str(args.run_dir / name), max_steps=max_steps, num_workers=0, seed=args.seed,
             checkpoint_every=0, progress=True, log_every=10,
         )
-        train(recipe, train_data, trainer)
+        outcome = train(recipe, train_data, trainer)
+        if outcome.interrupted:  # SIGTERM or Ctrl-C: the engine saved a checkpoint; stop here
+            sys.exit(f"{label}: interrupted by {outcome.stop_reason} at step {outcome.global_step}; "
+                     f"checkpoint {outcome.checkpoint}")
         minutes = (time.perf_counter() - start) / 60
         results[f"{label} trained"] = evaluate_depth(recipe, test_loader)
         print(f"{label}: trained in {minutes:.1f} min, held-out abs_rel "
