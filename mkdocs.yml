@@ -42,6 +42,7 @@ nav:
       - Training: guides/training.md
       - Evaluation: guides/evaluation.md
       - Prediction and 3D: guides/prediction.md
+      - Visual results: guides/visual_results.md
   - API:
       - Geometry: api/geometry.md
       - Warping (Eq. 1): api/warp.md
