@@ -35,7 +35,9 @@ import torch
 from _machine import cpu_model
 from torch.utils.flop_counter import FlopCounterMode
 
+from selfsup_depth.cli_render import parse_size
 from selfsup_depth.data import create_dataset
+from selfsup_depth.engine import move_to_device
 from selfsup_depth.recipes import create_recipe
 
 RECIPES = ("monodepth2", "af_sfmlearner", "mdass")
@@ -48,20 +50,9 @@ def _sync(device: torch.device) -> None:
 
 def _size(text: str) -> tuple[int, int]:
     try:
-        height, width = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--size: expected HEIGHTxWIDTH such as 256x320, got {text!r}") from None
-    return height, width
-
-
-def _to(batch, device: torch.device):
-    if isinstance(batch, torch.Tensor):
-        return batch.to(device)
-    if isinstance(batch, dict):
-        return {k: _to(v, device) for k, v in batch.items()}
-    if isinstance(batch, (list, tuple)):
-        return type(batch)(_to(v, device) for v in batch)
-    return batch
+        return parse_size(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error).removeprefix("size: ")) from None
 
 
 def build(name: str, size: tuple[int, int], batch_size: int, device: torch.device, amp: bool):
@@ -70,7 +61,7 @@ def build(name: str, size: tuple[int, int], batch_size: int, device: torch.devic
     overrides = {"height": size[0], "width": size[1], "batch_size": batch_size}
     recipe = create_recipe(name, overrides=overrides).to(device)
     data = create_dataset("synthetic", split="train", config=recipe.config)
-    batch = _to(torch.utils.data.default_collate([data[i % len(data)] for i in range(batch_size)]), device)
+    batch = move_to_device(torch.utils.data.default_collate([data[i % len(data)] for i in range(batch_size)]), device)
     optimisers = {
         phase: torch.optim.Adam(recipe.phase_parameters(phase), lr=recipe.learning_rate(phase))
         for phase in recipe.phases

@@ -22,10 +22,11 @@ import numpy as np
 import torch
 
 from selfsup_depth._atomic import atomic_write_bytes
+from selfsup_depth.cli_render import parse_size
 from selfsup_depth.data import create_dataset
 from selfsup_depth.data.synthetic_scared import write_scared
 from selfsup_depth.engine import TrainerConfig, train
-from selfsup_depth.evaluation import evaluate_depth
+from selfsup_depth.evaluation import evaluate_depth, resize_depth
 from selfsup_depth.metrics import DEPTH_METRIC_NAMES
 from selfsup_depth.recipes import create_recipe
 
@@ -59,10 +60,9 @@ def parse_args(recipe: str, default_steps: int, argv: list[str] | None = None) -
             parser.error(f"{flag}: expected an integer >= {low}, got {value}")
     if args.size is not None:
         try:
-            args.size = tuple(int(v) for v in args.size.lower().split("x"))
-            assert len(args.size) == 2
-        except (ValueError, AssertionError):
-            parser.error(f"--size: expected HEIGHTxWIDTH such as 64x96, got {args.size!r}")
+            args.size = parse_size(args.size)
+        except ValueError as error:
+            parser.error(f"--{error}")
     return args
 
 
@@ -108,8 +108,7 @@ def save_pictures(recipes: dict[str, torch.nn.Module], dataset, path: Path, coun
         tiles = [(image.permute(1, 2, 0).numpy()[..., ::-1] * 255).astype(np.uint8)]
         for recipe in recipes.values():
             recipe.eval()
-            pred = recipe.predict_depth(image[None])[0, 0]
-            pred = torch.nn.functional.interpolate(pred[None, None], size=gt.shape, mode="bilinear")[0, 0]
+            pred = resize_depth(recipe.predict_depth(image[None]), tuple(gt.shape))[0, 0]  # the protocol's resize
             tiles.append(colour(pred * (gt[valid].median() / pred[valid].median()), low, high))
         tiles.append(colour(gt, low, high))
         tiles = [cv2.resize(t, (gt.shape[1], gt.shape[0])) for t in tiles]
@@ -149,11 +148,15 @@ def main(recipe_name: str, default_steps: int, argv: list[str] | None = None) ->
     args.run_dir.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict] = {}
     trained: dict[str, torch.nn.Module] = {}
+    datasets: dict[tuple, tuple] = {}  # the recipes share one size, so the data is built once
     for name, run_preset in runs:
         torch.manual_seed(args.seed)
         recipe = create_recipe(name, preset=run_preset, overrides=settings)
-        train_data = create_dataset("scared", root=root, split="train", config=recipe.config)
-        test_data = create_dataset("scared", root=root, split="test", config=recipe.config)
+        cfg = recipe.config
+        key = (cfg.height, cfg.width, tuple(cfg.scales))
+        if key not in datasets:
+            datasets[key] = tuple(create_dataset("scared", root=root, split=sp, config=cfg) for sp in ("train", "test"))
+        train_data, test_data = datasets[key]
         test_loader = torch.utils.data.DataLoader(test_data, batch_size=8, shuffle=False, num_workers=0)
         label = NAMES[name] if run_preset is None or name != "mdass" else f"M-DASS (preset {run_preset})"
         if not results:

@@ -77,6 +77,16 @@ def _check(name: str, allowed: tuple[str, ...], root: str | Path | None) -> None
         raise FileNotFoundError(f"--data-root: the {name!r} dataset needs its folder")
 
 
+def _synthetic(split: str, height: int, width: int, frames: int | None, sequences: int | None):
+    """The synthetic split at one scale; `frames` / `sequences` of None keep the factory's defaults."""
+    values: dict[str, Any] = {"height": height, "width": width, "scales": (0,)}
+    if frames is not None:
+        values["synthetic_frames"] = frames
+    if sequences is not None:
+        values["synthetic_sequences"] = sequences
+    return create_dataset("synthetic", split=split, config=values)
+
+
 def depth_eval_dataset(
     name: str,
     *,
@@ -107,12 +117,7 @@ def depth_eval_dataset(
     _check(name, DEPTH_EVAL_DATASETS, root)
     height, width = _size(config)
     if name == "synthetic":
-        values = {"height": height, "width": width, "scales": (0,)}
-        if synthetic_frames is not None:
-            values["synthetic_frames"] = synthetic_frames
-        if synthetic_sequences is not None:
-            values["synthetic_sequences"] = synthetic_sequences
-        return create_dataset("synthetic", split=split, config=values)
+        return _synthetic(split, height, width, synthetic_frames, synthetic_sequences)
     split_file = resolve_split(name, root, split)
     common: dict[str, Any] = {"height": height, "width": width, "num_scales": 1, "frame_ids": (0,), "crop": crop}
     if name == "scared":
@@ -146,12 +151,7 @@ def pose_eval_dataset(
     _check(name, POSE_EVAL_DATASETS, root)
     height, width = _size(config)
     if name == "synthetic":
-        values = {"height": height, "width": width, "scales": (0,)}
-        if synthetic_frames is not None:
-            values["synthetic_frames"] = synthetic_frames
-        if synthetic_sequences is not None:
-            values["synthetic_sequences"] = synthetic_sequences
-        return create_dataset("synthetic", split=split, config=values)
+        return _synthetic(split, height, width, synthetic_frames, synthetic_sequences)
     common: dict[str, Any] = {"height": height, "width": width, "num_scales": 1, "frame_ids": (0, -1)}
     if name == "sfm_clip":
         split_file = None if root is None else resolve_split(name, root, split)
