@@ -12,8 +12,13 @@ is reported apart). Then the ground-truth checks on a few 256x320 sequences: the
 t reconstructed from t-1 and t+1 with the true depth and pose (albedo only and with the default
 shading), the identity-pose error on the same pixels, and how often folds occlude the wall.
 
+Throughput: `write_scared` end to end (render, PNG, TIFF and JSON writes) of 2 sequences at
+256x320 in one process with 1 thread, one process with 2 threads, and `workers=2` (two processes of
+one thread each), in interleaved rounds; frames per second and the ratio to one process.
+
     python bench/render.py                       # threads 1 and the default
     python bench/render.py --threads 2 --frames 9
+    python bench/render.py --parts throughput --rounds 5
 """
 
 from __future__ import annotations
@@ -22,12 +27,15 @@ import argparse
 import os
 import platform
 import statistics
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 
 from selfsup_depth.data.synthetic import LumenConfig, LumenScene, _camera_rays, render_sequence
 from selfsup_depth.data.synthetic_checks import depth_discontinuities, photometric_consistency
+from selfsup_depth.data.synthetic_scared import write_scared
 from selfsup_depth.geometry import invert_transform
 
 
@@ -97,6 +105,21 @@ def speed_rows(thread_counts, sizes, frames_per_size):
     return rows
 
 
+def throughput_rows(rounds: int, frames: int, size=(256, 320)) -> dict[str, list[float]]:
+    """Frames per second of `write_scared` (2 sequences of `frames`) per contender, one entry per round."""
+    contenders = {"1 process, 1 thread": (1, 1), "1 process, 2 threads": (2, 1), "2 processes (workers=2)": (1, 2)}
+    rates: dict[str, list[float]] = {name: [] for name in contenders}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(rounds):
+            for name, (threads, workers) in contenders.items():
+                torch.set_num_threads(threads)
+                time.sleep(0.5)
+                start = time.perf_counter()
+                write_scared(Path(tmp) / f"{r}_{workers}_{threads}", 2, frames, size, seed=r, workers=workers)
+                rates[name].append(2 * frames / (time.perf_counter() - start))
+    return rates
+
+
 def consistency_rows(sequences: int, frames: int, size):
     rows = {}
     for name, config in (
@@ -122,10 +145,33 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=sorted({1, torch.get_num_threads()}))
     parser.add_argument("--frames", type=int, default=7, help="frames timed at 256x320 (a third of it at 1024x1280)")
     parser.add_argument("--sequences", type=int, default=3, help="sequences of the self-consistency check")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the throughput test")
+    parser.add_argument("--throughput-frames", type=int, default=16, help="frames per sequence, throughput test")
+    parser.add_argument("--parts", default="speed,throughput,consistency", help="comma-separated parts to run")
     args = parser.parse_args()
+    parts = set(args.parts.split(","))
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     print(f"CPU: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
           f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")  # fmt: skip
+    if "speed" in parts:
+        speed_table(args)
+    if "throughput" in parts:
+        print()
+        print(f"write_scared throughput, 2 sequences x {args.throughput_frames} frames at 256x320, "
+              f"{args.rounds} interleaved rounds:")  # fmt: skip
+        print()
+        print("| contender | median frames/s | best frames/s | median / 1 process, 1 thread |")
+        print("| --- | ---: | ---: | ---: |")
+        rates = throughput_rows(args.rounds, args.throughput_frames)
+        base = statistics.median(rates["1 process, 1 thread"])
+        for name, values in rates.items():
+            median = statistics.median(values)
+            print(f"| {name} | {median:.1f} | {max(values):.1f} | {median / base:.2f}x |")
+    if "consistency" in parts:
+        consistency_table(args)
+
+
+def speed_table(args: argparse.Namespace) -> None:
     print()
     print(
         "| threads | size | scene build (s) | ours: median ms/frame | frames/s | best ms/frame "
@@ -136,6 +182,9 @@ def main() -> None:
     for threads, size, build, median, best, plain in rows:
         print(f"| {threads} | {size} | {build:.2f} | {median * 1e3:.1f} | {1 / median:.1f} | {best * 1e3:.1f} "
               f"| {plain * 1e3:.1f} | {plain / median:.1f}x |")  # fmt: skip
+
+
+def consistency_table(args: argparse.Namespace) -> None:
     torch.set_num_threads(min(args.threads))
     print()
     print(f"Ground truth at 256x320, {args.sequences} sequences of 8 frames, each frame from both neighbours:")

@@ -72,6 +72,12 @@ def add_render_parser(subparsers) -> argparse.ArgumentParser:
         default=None,
         help="torch threads (default: torch's; 1 is best on a busy machine)",
     )
+    parser.add_argument(
+        "--workers",
+        type=_int_at_least(1),
+        default=1,
+        help="rendering processes, one thread each (default 1; the number of free cores is fastest)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run_render)
     return parser
@@ -113,6 +119,7 @@ def run_render(args: argparse.Namespace) -> int:
                 args.seed,
                 overwrite=args.overwrite,
                 progress=progress,
+                workers=args.workers,
             )
         except FileExistsError as error:
             print(f"selfsup-depth render: error: {error}", file=sys.stderr)

@@ -381,6 +381,41 @@ def test_write_scared_is_atomic(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []  # neither the target nor the temporary folder
 
 
+def _tree_bytes(root):
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_write_scared_with_workers_writes_the_same_files(tmp_path):
+    one = write_scared(tmp_path / "one", 2, 6, (24, 32), seed=5)
+    seen = []
+    two = write_scared(tmp_path / "two", 2, 6, (24, 32), seed=5, workers=2, progress=lambda d, t: seen.append((d, t)))
+    assert _tree_bytes(one) == _tree_bytes(two)
+    assert len(_tree_bytes(one)) == 2 * 6 * 3 + 4  # png, tiff, json per frame; 3 splits and synthetic.json
+    assert seen[-1] == (12, 12) and [d for d, _ in seen] == sorted(d for d, _ in seen)
+
+
+def test_write_scared_with_workers_is_atomic(tmp_path, monkeypatch):
+    calls = []  # each forked worker counts in its own copy
+    original = synthetic_scared._write_frame
+
+    def failing(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise OSError("disk full")
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(synthetic_scared, "_write_frame", failing)
+    with pytest.raises(OSError, match="disk full"):
+        write_scared(tmp_path / "scared", 1, 8, (16, 20), workers=2)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_write_scared_refuses_bad_workers(tmp_path):
+    with pytest.raises(ValueError, match="workers"):
+        write_scared(tmp_path / "out", 1, 3, (16, 20), workers=0)
+    assert not (tmp_path / "out").exists()
+
+
 def test_write_scared_refuses_to_overwrite_unless_asked(tmp_path):
     root = write_scared(tmp_path / "out", 1, 3, (16, 20), seed=1)
     with pytest.raises(FileExistsError, match="root"):
@@ -393,7 +428,7 @@ def test_write_scared_refuses_to_overwrite_unless_asked(tmp_path):
 def test_cli_render(tmp_path, capsys):
     out = tmp_path / "render"
     assert main(["render", "--out", str(out), "--sequences", "2", "--frames", "3", "--size", "16x20",
-                 "--seed", "4", "--no-progress"]) == 0  # fmt: skip
+                 "--seed", "4", "--no-progress", "--workers", "2"]) == 0  # fmt: skip
     assert "wrote 2 sequence(s)" in capsys.readouterr().out
     png = cv2.imread(str(out / "dataset2/keyframe1/image_02/data/0000000003.png"))
     assert png.shape == (16, 20, 3)

@@ -44,6 +44,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import cv2
@@ -148,6 +149,55 @@ def _write_frame(data: Path, frame: int, image: torch.Tensor, depth: torch.Tenso
     (data / "frame_data" / f"frame_data{frame:06d}.json").write_text(json.dumps(record))
 
 
+_worker_scenes: dict[tuple, LumenScene] = {}
+
+
+def _init_worker() -> None:
+    torch.set_num_threads(1)  # one process per core: the renderer's ops are too small to share a core
+
+
+def _render_and_write(data: Path, scene: LumenScene, size: tuple[int, int], frames: range) -> int:
+    """Render `frames` of `scene` and write them under `data`; returns how many were written."""
+    K = scene.intrinsics(*size)
+    poses = scared_camera_pose(scene.T_cam_from_world)
+    for frame in frames:
+        image, depth = scene.render(frame, *size)
+        _write_frame(data, frame, image, depth, K, poses[frame])
+    return len(frames)
+
+
+def _worker_job(
+    data: Path, num_frames: int, scene_seed: int, config: LumenConfig, size: tuple[int, int], frames: range
+) -> int:
+    """A pool worker's job: the frames of one scene, built once per worker and kept for its next chunk."""
+    key = (num_frames, scene_seed, repr(config))
+    if key not in _worker_scenes:
+        _worker_scenes.clear()
+        _worker_scenes[key] = LumenScene(num_frames, scene_seed, config)
+    return _render_and_write(data, _worker_scenes[key], size, frames)
+
+
+def _run_in_pool(jobs: list[tuple], workers: int, progress, total: int) -> int:
+    """Run the render jobs in `workers` forked processes; the first error cancels the rest and is raised."""
+    import multiprocessing
+
+    done = 0
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"), initializer=_init_worker) as pool:
+        pending = {pool.submit(_worker_job, *job) for job in jobs}
+        try:
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                for future in finished:
+                    done += future.result()  # re-raises a worker's error here
+                    if progress is not None:
+                        progress(done, total)
+        except BaseException:
+            for future in pending:
+                future.cancel()
+            raise
+    return done
+
+
 def write_scared(
     root: str | os.PathLike,
     num_sequences: int = 1,
@@ -159,6 +209,7 @@ def write_scared(
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
     test_sequences: int = 1,
+    workers: int = 1,
 ) -> Path:
     """Render `num_sequences` synthetic sequences and write them in the SCARED AF layout at `root`.
 
@@ -177,6 +228,10 @@ def write_scared(
         progress: called as `progress(frames_done, frames_total)` after each frame.
         test_sequences: with 3 or more sequences, how many of the last ones form the test split
             (the one before them is validation, the rest train); at most ``num_sequences - 2``.
+        workers: processes that render at once, one torch thread each (>= 1). With 1 the frames
+            are rendered here with the current thread setting. The files are the same either way;
+            on a machine with `n` free cores, `workers=n` renders about `n` times as many frames per
+            second as one process (see the benchmarks page).
 
     Returns:
         `root` as a `Path`.
@@ -199,6 +254,7 @@ def write_scared(
     height, width = _check_size(size)
     seed = _check_int(seed, "seed", 0)
     test_sequences = _check_int(test_sequences, "test_sequences", 1)
+    workers = _check_int(workers, "workers", 1)
     if num_sequences >= 3 and test_sequences > num_sequences - 2:
         raise ValueError(
             f"test_sequences: expected at most num_sequences - 2 = {num_sequences - 2} (one sequence each "
@@ -213,20 +269,22 @@ def write_scared(
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
     try:
-        total, done = num_sequences * num_frames, 0
+        total, done, jobs = num_sequences * num_frames, 0, []
         for s in range(num_sequences):
-            scene = LumenScene(num_frames, derive_seed(seed, s), config)
-            K = scene.intrinsics(height, width)
-            poses = scared_camera_pose(scene.T_cam_from_world)
             data = tmp / f"dataset{s + 1}" / "keyframe1" / "image_02" / "data"
             (data / "groundtruth").mkdir(parents=True)
             (data / "frame_data").mkdir()
+            if workers > 1:  # chunks of 4 frames keep both the workers and the progress bar busy
+                jobs += [(data, num_frames, derive_seed(seed, s), config, (height, width),
+                          range(start, min(start + 4, num_frames))) for start in range(0, num_frames, 4)]  # fmt: skip
+                continue
+            scene = LumenScene(num_frames, derive_seed(seed, s), config)
             for frame in range(num_frames):
-                image, depth = scene.render(frame, height, width)
-                _write_frame(data, frame, image, depth, K, poses[frame])
-                done += 1
+                done += _render_and_write(data, scene, (height, width), range(frame, frame + 1))
                 if progress is not None:
                     progress(done, total)
+        if jobs:
+            _run_in_pool(jobs, workers, progress, total)
         (tmp / "splits").mkdir()
         for name, lines in _split_lines(num_sequences, num_frames, test_sequences).items():
             (tmp / "splits" / f"{name}_files.txt").write_text("".join(line + "\n" for line in lines))
