@@ -100,7 +100,8 @@ def read_scared_pose(path: str | os.PathLike) -> np.ndarray:
     ``pose[f] @ inv(pose[f-1])`` is the relative pose, as in AF-SfMLearner's ``export_gt_pose.py``.
     The synthetic writer uses the same convention, and a round-trip test checks it. EndoDAC's loader
     inverts ``camera-pose`` instead; which reading matches the real kinematics has not been checked
-    on real SCARED data.
+    on real SCARED data: :func:`selfsup_depth.data.scared_pose_check.check_scared_pose_reading`
+    tells from a folder's own scene points.
 
     Raises:
         FileNotFoundError: if the file does not exist.
