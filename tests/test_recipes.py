@@ -208,3 +208,23 @@ def test_da_joint_forward_is_one_depth_pass_with_the_same_outputs_as_two():
             torch.testing.assert_close(outputs["joint"][key][s], outputs["separate"][key][s], rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(outputs["joint"]["keep_mask"], outputs["separate"]["keep_mask"])
     assert outputs["joint"]["keep_mask"].min() == 0  # a rectangle was masked
+
+
+def test_mask_out_of_view_restricts_the_reprojection_mean_to_in_view_pixels():
+    torch.manual_seed(0)
+    batch = make_batch()
+    recipe = create_recipe("af_sfmlearner", overrides={**TINY, "mask_out_of_view": True}).eval()
+    with torch.no_grad():
+        out = recipe(batch, "main")
+    # A pose that moves the camera sideways pushes the left columns out of the source's view.
+    shift = torch.eye(4).expand(2, 4, 4).clone()
+    shift[:, 0, 3] = 0.5 * out["depth"][0].mean()
+    out["T_src_from_tgt"] = dict.fromkeys(recipe.source_ids(), shift)
+    out.update(recipe.warp_sources(batch, out["depth"], out["T_src_from_tgt"]))
+    for s in recipe.config.scales:
+        for f in recipe.source_ids():
+            valid = out["valid"][s][f]
+            assert 0 < valid.mean() < 1
+            assert torch.equal(recipe.reprojection_mask(out, s, f), out["occlusion"][f] * valid)
+    recipe.config.mask_out_of_view = False  # the published default: the flow occlusion mask alone
+    assert torch.equal(recipe.reprojection_mask(out, 0, 1), out["occlusion"][1])

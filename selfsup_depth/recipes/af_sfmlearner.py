@@ -62,6 +62,7 @@ class AFSfMLearnerConfig(RecipeConfig):
     ssim_window: str = "box3"
     padding_mode: str = "border"
     flow_learning_rate: float = 1e-4
+    mask_out_of_view: bool = False
     encoder_weights: str | None = None
     position_weights: str | None = None
 
@@ -218,6 +219,14 @@ class AFSfMLearner(Monodepth2):
         terms["total"] = terms["registration"] + cfg.position_smoothness * terms["flow_smoothness"]
         return terms
 
+    def reprojection_mask(self, outputs: dict[str, Any], scale: int, source: int) -> torch.Tensor:
+        """The pixels the reprojection term averages over: the flow occlusion mask, and with
+        ``mask_out_of_view`` also the depth warp's in-view mask (the source pixel lies inside it)."""
+        mask = outputs["occlusion"][source]
+        if self.config.mask_out_of_view:
+            mask = mask * outputs["valid"][scale][source].to(mask.dtype)
+        return mask
+
     def _main_losses(self, batch: dict[str, Any], outputs: dict[str, Any]) -> dict[str, torch.Tensor]:
         cfg, sources = self.config, self.source_ids()
         target = batch["color"][0][0]
@@ -230,7 +239,7 @@ class AFSfMLearner(Monodepth2):
                         photometric_error(
                             outputs["warped"][s][f], outputs["calibrated"][f][s], ssim_window=cfg.ssim_window
                         ),
-                        outputs["occlusion"][f],
+                        self.reprojection_mask(outputs, s, f),
                     )
                     for f in sources
                 )
