@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import torch
 
-from selfsup_depth._atomic import atomic_write_bytes
+from selfsup_depth._atomic import atomic_write_png
 from selfsup_depth.geometry import axis_angle_translation_to_matrix, normalized_to_pixel_intrinsics
 from selfsup_depth.metrics import DepthMetricsAccumulator, snippet_pose_errors
 from selfsup_depth.warp import warp_frame
@@ -55,14 +55,6 @@ def render(K: torch.Tensor, T_cam_from_tgt: torch.Tensor) -> tuple[torch.Tensor,
     lam = (PLANE_OFFSET + n_cam @ t) / (rays @ n_cam)
     points_tgt = (lam[..., None] * rays - t) @ R
     return texture(points_tgt), lam[None]
-
-
-def write_png_atomic(path: Path, image_bgr: np.ndarray) -> None:
-    """Encode a PNG and write it atomically, so an interrupted run leaves no half-written file."""
-    ok, encoded = cv2.imencode(".png", image_bgr)
-    if not ok:
-        raise OSError(f"could not encode {path}")
-    atomic_write_bytes(path, encoded.tobytes())
 
 
 def main() -> None:
@@ -127,7 +119,7 @@ def main() -> None:
     err_bgr = cv2.applyColorMap((err * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
     panel = np.concatenate([to_bgr(target), to_bgr(source), to_bgr(warped[0] * valid[0]), err_bgr], axis=1)
     out = args.out / "warp_demo.png"
-    write_png_atomic(out, panel)
+    atomic_write_png(out, panel)
     print(f"4. wrote {out} (target | source | source warped into the target | "
           f"error on valid pixels, stretched to its maximum {float(masked_error.max()):.4f})")
 

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["atomic_write", "atomic_write_bytes"]
+__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_png"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO[Any]], None], *, binary: bool = True) -> Path:
@@ -58,3 +58,23 @@ def _umask() -> int:
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write `data` to `path` atomically."""
     return atomic_write(path, lambda handle: handle.write(data))
+
+
+def atomic_write_png(path: str | os.PathLike, image: Any) -> Path:
+    """Encode `image` (an OpenCV image: `(H, W)` or `(H, W, 3)` BGR, uint8 or uint16) as PNG and write it atomically.
+
+    Raises:
+        ValueError: if OpenCV cannot encode it (the path is named).
+
+    Examples:
+        >>> import numpy as np, tempfile
+        >>> path = atomic_write_png(Path(tempfile.mkdtemp()) / "a.png", np.zeros((2, 3, 3), np.uint8))
+        >>> path.read_bytes()[:4]
+        b'\\x89PNG'
+    """
+    import cv2
+
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError(f"{str(path)!r}: could not encode the image as PNG")
+    return atomic_write_bytes(path, encoded.tobytes())

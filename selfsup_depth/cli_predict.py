@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from selfsup_depth import __version__
-from selfsup_depth._atomic import atomic_write, atomic_write_bytes
+from selfsup_depth._atomic import atomic_write, atomic_write_png
 from selfsup_depth.data.scared import SCARED_K_NORM
 from selfsup_depth.pointcloud import VoxelFusion, depth_to_point_cloud, transform_points, write_ply
 from selfsup_depth.prediction import DepthPredictor, colorize_depth, find_inputs
@@ -72,13 +72,6 @@ class PredictOptions:
         if self.K_pixels is not None:
             return np.asarray(self.K_pixels, dtype=np.float64)
         return np.asarray(self.K_normalized, dtype=np.float64) * np.array([[width], [height], [1.0]])
-
-
-def _encode_png(image: np.ndarray, path: Path) -> bytes:
-    ok, encoded = cv2.imencode(".png", image)
-    if not ok:
-        raise ValueError(f"{str(path)!r}: could not encode the PNG")
-    return encoded.tobytes()
 
 
 def _save_npy(path: Path, array: np.ndarray) -> Path:
@@ -149,7 +142,7 @@ def write_predictions(
             colour = colorize_depth(depth)
             if options.side_by_side:
                 colour = np.hstack([cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), colour])
-            atomic_write_bytes(paths["png"], _encode_png(colour, paths["png"]))
+            atomic_write_png(paths["png"], colour)
             entry = {"name": frame.name, "source": frame.source, "depth": paths["depth"].name, "unit": "mm",
                      "scale": options.scale, "shape": [height, width],
                      "depth_min": float(depth.min()), "depth_max": float(depth.max())}

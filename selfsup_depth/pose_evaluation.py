@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import torch
 
-from selfsup_depth._atomic import atomic_write_bytes
+from selfsup_depth._atomic import atomic_write_png
 from selfsup_depth.metrics import chain_relative_poses, snippet_pose_errors
 
 __all__ = ["Trajectory", "align_trajectory", "collect_trajectories", "evaluate_pose", "plot_trajectories"]
@@ -192,10 +192,7 @@ def plot_trajectories(trajectories: list[Trajectory], path: str | os.PathLike, *
         cv2.putText(title, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
         rows += [title, np.hstack(panels)]
     image = np.vstack(rows)
-    ok, encoded = cv2.imencode(".png", image)
-    if not ok:
-        raise ValueError(f"{str(path)!r}: the trajectory plot could not be encoded as PNG")
-    return atomic_write_bytes(path, encoded.tobytes())
+    return atomic_write_png(path, image)
 
 
 def _panel(gt: np.ndarray, pred: np.ndarray, x_name: str, y_name: str, size: int) -> np.ndarray:
