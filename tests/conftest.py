@@ -21,6 +21,20 @@ def dtype(request) -> torch.dtype:
     return request.param
 
 
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A training checkpoint of an untrained 64x64 Monodepth2 (single scale) at step 7, for the CLIs."""
+    from selfsup_depth.checkpoint import save_checkpoint
+    from selfsup_depth.config import config_to_dict
+    from selfsup_depth.recipes import create_recipe
+
+    torch.manual_seed(0)
+    recipe = create_recipe("monodepth2", overrides={"height": 64, "width": 64, "scales": (0,)})
+    path = tmp_path_factory.mktemp("ckpt") / "latest.pt"
+    state = {"recipe": "monodepth2", "config": config_to_dict(recipe.config_dict()), "model": recipe.state_dict()}
+    return save_checkpoint({**state, "global_step": 7}, path)
+
+
 def make_K(fx: float, fy: float, cx: float, cy: float, batch: int = 1, dtype=torch.float32) -> torch.Tensor:
     """Pixel intrinsics `(batch, 3, 3)`."""
     K = torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=dtype)

@@ -16,10 +16,8 @@ import torch
 
 from selfsup_depth.checkpoint import save_checkpoint
 from selfsup_depth.cli_eval import add_evaluate_parser
-from selfsup_depth.config import config_to_dict
 from selfsup_depth.evaluation import PROTOCOLS, evaluate_depth, format_table3_row, get_protocol, resize_depth
 from selfsup_depth.evaluation_data import depth_eval_dataset
-from selfsup_depth.recipes import create_recipe
 
 
 class Fixed:
@@ -198,15 +196,6 @@ def write_scared(root: Path, frames: int = 4, size: tuple[int, int] = (32, 40)) 
     (root / "splits").mkdir()
     (root / "splits" / "test_files.txt").write_text(
         "\n".join(f"dataset1/keyframe1\t{i}\tl" for i in range(2, frames)))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:
-    torch.manual_seed(0)
-    recipe = create_recipe("monodepth2", overrides={"height": 64, "width": 64, "scales": (0,)})
-    path = tmp_path_factory.mktemp("ckpt") / "latest.pt"
-    return save_checkpoint({"recipe": "monodepth2", "config": config_to_dict(recipe.config_dict()),
-                            "model": recipe.state_dict(), "global_step": 7}, path)
 
 
 def evaluate(*argv: str) -> int:

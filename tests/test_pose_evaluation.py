@@ -5,16 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
 
-from selfsup_depth.checkpoint import save_checkpoint
 from selfsup_depth.cli_eval import add_evaluate_pose_parser
-from selfsup_depth.config import config_to_dict
 from selfsup_depth.data import find_sfm_clip
 from selfsup_depth.metrics import ate, chain_relative_poses
 from selfsup_depth.pose_evaluation import (
@@ -24,7 +21,6 @@ from selfsup_depth.pose_evaluation import (
     evaluate_pose,
     plot_trajectories,
 )
-from selfsup_depth.recipes import create_recipe
 
 
 def translation(x: float, y: float, z: float) -> np.ndarray:
@@ -149,15 +145,6 @@ def test_alignment_and_plot(tmp_path):
 
 
 # -- the command line ---------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:
-    torch.manual_seed(0)
-    recipe = create_recipe("monodepth2", overrides={"height": 64, "width": 64, "scales": (0,)})
-    path = tmp_path_factory.mktemp("ckpt") / "latest.pt"
-    return save_checkpoint({"recipe": "monodepth2", "config": config_to_dict(recipe.config_dict()),
-                            "model": recipe.state_dict()}, path)
 
 
 def evaluate_pose_cli(*argv: str) -> int:

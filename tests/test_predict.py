@@ -9,11 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import torch
 
-from selfsup_depth.checkpoint import save_checkpoint
 from selfsup_depth.cli_predict import PredictOptions, add_predict_parser, write_predictions
-from selfsup_depth.config import config_to_dict
 from selfsup_depth.pointcloud import (
     VoxelFusion,
     depth_to_point_cloud,
@@ -24,7 +21,6 @@ from selfsup_depth.pointcloud import (
     write_ply,
 )
 from selfsup_depth.prediction import DepthPredictor, find_inputs
-from selfsup_depth.recipes import create_recipe
 
 
 def parse_ply(path: Path) -> np.ndarray:
@@ -97,15 +93,6 @@ def test_render_point_cloud_draws_near_points_over_far_ones():
 
 
 # -- the command line ---------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:
-    torch.manual_seed(0)
-    recipe = create_recipe("monodepth2", overrides={"height": 64, "width": 64, "scales": (0,)})
-    path = tmp_path_factory.mktemp("ckpt") / "latest.pt"
-    return save_checkpoint({"recipe": "monodepth2", "config": config_to_dict(recipe.config_dict()),
-                            "model": recipe.state_dict()}, path)
 
 
 def image(seed: int, size=(48, 60)) -> np.ndarray:
