@@ -21,18 +21,27 @@ import cv2
 import numpy as np
 import torch
 
-from selfsup_depth._atomic import atomic_write_bytes
+from selfsup_depth._atomic import atomic_write_bytes, atomic_write_png
 from selfsup_depth.cli_render import parse_size
 from selfsup_depth.data import create_dataset
+from selfsup_depth.data.synthetic import LumenConfig
 from selfsup_depth.data.synthetic_scared import write_scared
 from selfsup_depth.engine import TrainerConfig, train
 from selfsup_depth.evaluation import evaluate_depth, resize_depth
 from selfsup_depth.metrics import DEPTH_METRIC_NAMES
 from selfsup_depth.recipes import create_recipe
 
-# The synthetic default: small enough that M-DASS trains in a few minutes on 2 CPU cores.
-DEMO_SETTINGS = {"height": 64, "width": 96, "batch_size": 4, "learning_rate": 2e-4, "scheduler_step_size": 1000}
-DEMO_DATA = {"sequences": 8, "frames": 24, "seed": 0, "test_sequences": 3}  # train 4, val 1, test 3
+# The synthetic default: small enough that M-DASS trains in a few minutes on 2 CPU cores. Each
+# recipe keeps its published losses and weights; the demo changes the optimisation budget (lr 2e-4,
+# decayed 10x after 3 epochs of 22 steps) and the pose output scale (0.01, Monodepth2's, for all
+# three: the synthetic camera moves about 1 mm per frame through a 12-18 mm lumen, a larger
+# translation-to-depth ratio than AF-SfMLearner's 0.001 starts from). See docs/benchmarks.md.
+DEMO_SETTINGS = {
+    "height": 64, "width": 96, "batch_size": 4, "learning_rate": 2e-4, "scheduler_step_size": 3,
+    "pose_output_scale": 0.01,
+}  # fmt: skip
+# train 4, val 1, test 3; the camera moves 0.75-1.5 mm per frame (half the renderer's default speed)
+DEMO_DATA = {"sequences": 8, "frames": 24, "seed": 0, "test_sequences": 3, "speed_mm": (0.75, 1.5)}
 NAMES = {"mdass": "M-DASS", "af_sfmlearner": "AF-SfMLearner", "monodepth2": "Monodepth2"}
 
 
@@ -77,19 +86,15 @@ def synthetic_scared(args: argparse.Namespace, size: tuple[int, int]) -> Path:
     """The synthetic SCARED-layout folder for `size`, rendered on first use (atomically)."""
     n, m, seed = args.sequences, args.frames, DEMO_DATA["seed"]
     n_test = max(1, min(DEMO_DATA["test_sequences"], n - 2))
-    root = cache_root(args) / f"synthetic_scared_{size[0]}x{size[1]}_{n}x{m}_test{n_test}_seed{seed}"
+    low, high = DEMO_DATA["speed_mm"]
+    name = f"synthetic_scared_{size[0]}x{size[1]}_{n}x{m}_test{n_test}_speed{low:g}-{high:g}_seed{seed}"
+    root = cache_root(args) / name
     if not (root / "splits" / "test_files.txt").is_file():
         print(f"rendering {n} synthetic sequences of {m} frames into {root}")
         root.parent.mkdir(parents=True, exist_ok=True)
-        write_scared(root, n, m, size, seed=seed, overwrite=root.exists(), test_sequences=n_test)
+        write_scared(root, n, m, size, seed=seed, config=LumenConfig(speed_mm=(low, high)), overwrite=root.exists(),
+                     test_sequences=n_test, workers=min(2, os.cpu_count() or 1))  # fmt: skip
     return root
-
-
-def write_png(path: Path, image_bgr: np.ndarray) -> None:
-    ok, encoded = cv2.imencode(".png", image_bgr)
-    if not ok:
-        raise OSError(f"could not encode {path}")
-    atomic_write_bytes(path, encoded.tobytes())
 
 
 def colour(depth: torch.Tensor, low: float, high: float) -> np.ndarray:
@@ -113,7 +118,7 @@ def save_pictures(recipes: dict[str, torch.nn.Module], dataset, path: Path, coun
         tiles.append(colour(gt, low, high))
         tiles = [cv2.resize(t, (gt.shape[1], gt.shape[0])) for t in tiles]
         rows.append(np.concatenate(tiles, axis=1))
-    write_png(path, np.concatenate(rows, axis=0))
+    atomic_write_png(path, np.concatenate(rows, axis=0))
     return path
 
 
