@@ -448,3 +448,11 @@ def test_one_hot_labels():
 def test_exception(call, error, match):
     with pytest.raises(error, match=match):
         call()
+
+
+def test_transposed_copy_is_exact_for_any_row_count():
+    from selfsup_depth.segmentation.factorization import _transposed_copy
+
+    V = torch.rand(3, 301, 7, generator=torch.Generator().manual_seed(0))  # 301 = 2 blocks of 128 + 45
+    out = _transposed_copy(V)
+    assert out.is_contiguous() and torch.equal(out, V.mT)

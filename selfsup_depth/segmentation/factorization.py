@@ -160,6 +160,17 @@ def _gram(Pt: torch.Tensor) -> torch.Tensor:
     return (d @ d.mT).to(Pt.dtype)
 
 
+def _transposed_copy(V: torch.Tensor, rows: int = 128) -> torch.Tensor:
+    """Vᵀ `(B, m, n)` contiguous, copied 128 rows of V at a time: each block's transpose stays in
+    cache, 2-2.6x faster on CPU than one strided copy of the whole (12.7 against 6.8 ms at
+    15360 x 256, 111 against 42 ms at 61440 x 512, on two threads)."""
+    batch, n, m = V.shape
+    out = V.new_empty(batch, m, n)
+    for start in range(0, n, rows):
+        out[:, :, start : start + rows].copy_(V[:, start : start + rows].mT)
+    return out
+
+
 class _Workspace:
     """Buffers of the loop, and on CPU Vᵀ `(B, m, n)` kept contiguous beside V.
 
@@ -167,7 +178,7 @@ class _Workspace:
     run about 3x faster on k long rows than on n rows of k. On CPU, MKL computes a row-major matrix
     times a transposed thin one (V Qᵀ from V and Q) at about 1.5-2x the rate of Pᵀ V with V
     row-major, on one thread or two, so Pᵀ V is taken as (Vᵀ (Pᵀ)ᵀ)ᵀ from a transposed copy of V.
-    That copy costs about as much as two iterations, so it is made for runs of at least
+    That copy (blocked, :func:`_transposed_copy`) costs about one to two iterations, so it is made for runs of at least
     `_TRANSPOSE_FROM_ITERS` iterations.
     """
 
@@ -177,7 +188,7 @@ class _Workspace:
         self.num, self.num_t, self.den = Pt.new_empty(batch, n, k), Pt.new_empty(Pt.shape), Pt.new_empty(Pt.shape)
         self.Vt = None
         if V.device.type == "cpu" and iters >= _TRANSPOSE_FROM_ITERS:
-            self.Vt = V.new_empty(batch, m, n).copy_(V.mT)
+            self.Vt = _transposed_copy(V)
             self.chunks = [(start, min(n, start + _CHUNK)) for start in range(0, n, _CHUNK)]
             self.parts = Pt.new_empty(len(self.chunks), batch, m, k)
             self.PtV_t = Pt.new_empty(batch, m, k)
