@@ -11,6 +11,7 @@ With `--data-root` the recipe's published settings are used unchanged.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -21,6 +22,7 @@ import cv2
 import numpy as np
 import torch
 
+from selfsup_depth import __version__
 from selfsup_depth._atomic import atomic_write_bytes, atomic_write_png
 from selfsup_depth.cli_render import parse_size
 from selfsup_depth.data import create_dataset
@@ -33,9 +35,10 @@ from selfsup_depth.recipes import create_recipe
 
 # The synthetic default: small enough that M-DASS trains in a few minutes on 2 CPU cores. Each
 # recipe keeps its published losses and weights; the demo changes the optimisation budget (lr 2e-4,
-# decayed 10x after 3 epochs of 22 steps) and the pose output scale (0.01, Monodepth2's, for all
-# three: the synthetic camera moves about 1 mm per frame through a 12-18 mm lumen, a larger
-# translation-to-depth ratio than AF-SfMLearner's 0.001 starts from). See docs/benchmarks.md.
+# and the flow network's 1e-4, decayed 10x after 3 epochs: 66 steps with this data and batch) and
+# the pose output scale (0.01, Monodepth2's, for all three: the synthetic camera moves about 1 mm
+# per frame through a 12-18 mm lumen, a larger translation-to-depth ratio than AF-SfMLearner's
+# 0.001 starts from). See docs/benchmarks.md.
 DEMO_SETTINGS = {
     "height": 64, "width": 96, "batch_size": 4, "learning_rate": 2e-4, "scheduler_step_size": 3,
     "pose_output_scale": 0.01,
@@ -86,13 +89,14 @@ def synthetic_scared(args: argparse.Namespace, size: tuple[int, int]) -> Path:
     """The synthetic SCARED-layout folder for `size`, rendered on first use (atomically)."""
     n, m, seed = args.sequences, args.frames, DEMO_DATA["seed"]
     n_test = max(1, min(DEMO_DATA["test_sequences"], n - 2))
-    low, high = DEMO_DATA["speed_mm"]
-    name = f"synthetic_scared_{size[0]}x{size[1]}_{n}x{m}_test{n_test}_speed{low:g}-{high:g}_seed{seed}"
-    root = cache_root(args) / name
+    config = LumenConfig(speed_mm=DEMO_DATA["speed_mm"])
+    # The renderer's settings and the library version are part of the name: a change renders anew.
+    tag = hashlib.sha1(f"{config!r} {__version__}".encode()).hexdigest()[:8]
+    root = cache_root(args) / f"synthetic_scared_{size[0]}x{size[1]}_{n}x{m}_test{n_test}_seed{seed}_{tag}"
     if not (root / "splits" / "test_files.txt").is_file():
         print(f"rendering {n} synthetic sequences of {m} frames into {root}")
         root.parent.mkdir(parents=True, exist_ok=True)
-        write_scared(root, n, m, size, seed=seed, config=LumenConfig(speed_mm=(low, high)), overwrite=root.exists(),
+        write_scared(root, n, m, size, seed=seed, config=config, overwrite=root.exists(),
                      test_sequences=n_test, workers=min(2, os.cpu_count() or 1))  # fmt: skip
     return root
 

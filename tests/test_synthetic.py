@@ -392,6 +392,10 @@ def test_write_scared_with_workers_writes_the_same_files(tmp_path):
     assert _tree_bytes(one) == _tree_bytes(two)
     assert len(_tree_bytes(one)) == 2 * 6 * 3 + 4  # png, tiff, json per frame; 3 splits and synthetic.json
     assert seen[-1] == (12, 12) and [d for d, _ in seen] == sorted(d for d, _ in seen)
+    assert len(seen) == 4  # one call per finished job (2 sequences x chunks of 4 and 2 frames)
+    single = []
+    write_scared(tmp_path / "three", 2, 6, (24, 32), seed=5, progress=lambda d, t: single.append(d))
+    assert single == list(range(1, 13))  # one process: one call per frame
 
 
 def test_write_scared_with_workers_is_atomic(tmp_path, monkeypatch):

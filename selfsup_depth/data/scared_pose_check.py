@@ -14,7 +14,10 @@ frames some way apart (10-20 frames), so that the candidates differ by more than
 
     >>> from selfsup_depth.data.scared_pose_check import check_scared_pose_reading
     >>> check_scared_pose_reading("SCARED", "dataset1/keyframe1", 1, 20)  # doctest: +SKIP
-    {'as_stored': 0.41, 'inverted': 6.9, 'identity': 3.8, 'best': 'as_stored'}
+    {'as_stored': ..., 'inverted': ..., 'identity': ..., 'best': 'as_stored' or 'inverted'}
+
+(On a synthetic folder written with the stored reading, frames 2 and 11 at 48x64 score 0.57 mm as
+stored and 6.2 mm inverted; no real SCARED folder has been checked.)
 """
 
 from __future__ import annotations

@@ -38,13 +38,14 @@ root/
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import logging
 import os
 import shutil
 import tempfile
 from collections.abc import Callable
-from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import cv2
@@ -156,13 +157,18 @@ def _init_worker() -> None:
     torch.set_num_threads(1)  # one process per core: the renderer's ops are too small to share a core
 
 
-def _render_and_write(data: Path, scene: LumenScene, size: tuple[int, int], frames: range) -> int:
-    """Render `frames` of `scene` and write them under `data`; returns how many were written."""
+def _render_and_write(
+    data: Path, scene: LumenScene, size: tuple[int, int], frames: range, after_frame: Callable[[], None] | None = None
+) -> int:
+    """Render `frames` of `scene` and write them under `data`, calling `after_frame()` after each;
+    returns how many were written."""
     K = scene.intrinsics(*size)
     poses = scared_camera_pose(scene.T_cam_from_world)
     for frame in frames:
         image, depth = scene.render(frame, *size)
         _write_frame(data, frame, image, depth, K, poses[frame])
+        if after_frame is not None:
+            after_frame()
     return len(frames)
 
 
@@ -182,11 +188,14 @@ def _run_in_pool(jobs: list[tuple], workers: int, progress, total: int) -> int:
     import multiprocessing
 
     done = 0
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"), initializer=_init_worker) as pool:
+    # fork shares the parent's modules at no cost; where a platform has no fork, spawn (every job's
+    # arguments pickle).
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(method), initializer=_init_worker) as pool:
         pending = {pool.submit(_worker_job, *job) for job in jobs}
         try:
             while pending:
-                finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for future in finished:
                     done += future.result()  # re-raises a worker's error here
                     if progress is not None:
@@ -229,9 +238,9 @@ def write_scared(
         test_sequences: with 3 or more sequences, how many of the last ones form the test split
             (the one before them is validation, the rest train); at most ``num_sequences - 2``.
         workers: processes that render at once, one torch thread each (>= 1). With 1 the frames
-            are rendered here with the current thread setting. The files are the same either way;
-            on a machine with `n` free cores, `workers=n` renders about `n` times as many frames per
-            second as one process (see the benchmarks page).
+            are rendered here with the current thread setting. The files are the same either way.
+            With 2 workers on 2 otherwise unused cores, `write_scared` wrote 1.73x as many frames
+            per second as one process (see the benchmarks page).
 
     Returns:
         `root` as a `Path`.
@@ -279,10 +288,9 @@ def write_scared(
                           range(start, min(start + 4, num_frames))) for start in range(0, num_frames, 4)]  # fmt: skip
                 continue
             scene = LumenScene(num_frames, derive_seed(seed, s), config)
-            for frame in range(num_frames):
-                done += _render_and_write(data, scene, (height, width), range(frame, frame + 1))
-                if progress is not None:
-                    progress(done, total)
+            counter = itertools.count(done + 1)
+            after_frame = None if progress is None else lambda c=counter: progress(next(c), total)
+            done += _render_and_write(data, scene, (height, width), range(num_frames), after_frame)
         if jobs:
             _run_in_pool(jobs, workers, progress, total)
         (tmp / "splits").mkdir()

@@ -162,8 +162,9 @@ def _gram(Pt: torch.Tensor) -> torch.Tensor:
 
 def _transposed_copy(V: torch.Tensor, rows: int = 128) -> torch.Tensor:
     """Vᵀ `(B, m, n)` contiguous, copied 128 rows of V at a time: each block's transpose stays in
-    cache, 2-2.6x faster on CPU than one strided copy of the whole (12.7 against 6.8 ms at
-    15360 x 256, 111 against 42 ms at 61440 x 512, on two threads)."""
+    cache, 1.9-2.6x faster on CPU than one strided copy of the whole (12.7 against 6.8 ms at
+    15360 x 256, 111 against 42 ms at 61440 x 512, 64 against 26 ms for 12 x 3840 x 512, on two
+    threads)."""
     batch, n, m = V.shape
     out = V.new_empty(batch, m, n)
     for start in range(0, n, rows):
