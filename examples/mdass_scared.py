@@ -5,7 +5,7 @@
     python examples/mdass_scared.py --data-root SCARED    # published settings on a SCARED folder
 
 Without `--data-root`, a small synthetic dataset in the SCARED AF layout is rendered once into a
-cache folder and read back with the SCARED loader; the last sequence is held out. The script prints
+cache folder and read back with the SCARED loader; the last three sequences are held out. The script prints
 the Table 1 metrics of the untrained network and of the trained one on the held-out frames, and
 saves pictures (input | prediction | ground truth) in the run folder.
 """

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from selfsup_depth.data.scared import read_scared_depth
 from selfsup_depth.data.scared_pose_check import check_scared_pose_reading, pose_reading_errors, read_scene_points
 from selfsup_depth.data.synthetic_scared import write_scared
 
@@ -42,9 +43,18 @@ def test_inverted_poses_are_found(scared_root, tmp_path):
 
 
 def test_read_scene_points_is_in_file_order_and_drops_unknown(scared_root):
-    points = read_scene_points(scared_root / "dataset1/keyframe1/image_02/data/groundtruth/scene_points000000.tiff")
-    assert points.shape[1] == 3 and (points[:, 2] > 0).all()
-    assert len(points) <= 48 * 64  # the bottom half (the absent right view) is all zeros and dropped
+    tiff = scared_root / "dataset1/keyframe1/image_02/data/groundtruth/scene_points000000.tiff"
+    points = read_scene_points(tiff)
+    depth = read_scared_depth(tiff)  # (48, 64): the left view's Z, 0 where unknown
+    # Column 2 is Z, row-major over the left view's known pixels; the zero bottom half is dropped.
+    assert len(points) == int((depth > 0).sum())
+    np.testing.assert_array_equal(points[:, 2], depth[depth > 0])
+    # X and Y are the back-projection of Z through the writer's K.
+    K = np.array(json.loads((tiff.parents[1] / "frame_data/frame_data000000.json").read_text())
+                 ["camera-calibration"]["KL"])  # fmt: skip
+    v, u = np.nonzero(depth > 0)
+    np.testing.assert_allclose(points[:, 0], (u - K[0, 2]) / K[0, 0] * points[:, 2], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(points[:, 1], (v - K[1, 2]) / K[1, 1] * points[:, 2], rtol=1e-4, atol=1e-4)
 
 
 def test_bad_input(scared_root, tmp_path):

@@ -365,8 +365,9 @@ def test_write_scared_refuses_a_test_split_that_leaves_no_train_or_val(tmp_path)
     assert not (tmp_path / "out").exists()
 
 
-def test_write_scared_is_atomic(tmp_path, monkeypatch):
-    calls = []
+@pytest.mark.parametrize(("workers", "frames"), [(1, 4), (2, 8)])
+def test_write_scared_is_atomic(tmp_path, monkeypatch, workers, frames):
+    calls = []  # with workers, each forked process counts in its own copy: each fails on its 3rd frame
     original = synthetic_scared._write_frame
 
     def failing(*args, **kwargs):
@@ -377,7 +378,7 @@ def test_write_scared_is_atomic(tmp_path, monkeypatch):
 
     monkeypatch.setattr(synthetic_scared, "_write_frame", failing)
     with pytest.raises(OSError, match="disk full"):
-        write_scared(tmp_path / "scared", 1, 4, (16, 20))
+        write_scared(tmp_path / "scared", 1, frames, (16, 20), workers=workers)
     assert list(tmp_path.iterdir()) == []  # neither the target nor the temporary folder
 
 
@@ -396,22 +397,6 @@ def test_write_scared_with_workers_writes_the_same_files(tmp_path):
     single = []
     write_scared(tmp_path / "three", 2, 6, (24, 32), seed=5, progress=lambda d, t: single.append(d))
     assert single == list(range(1, 13))  # one process: one call per frame
-
-
-def test_write_scared_with_workers_is_atomic(tmp_path, monkeypatch):
-    calls = []  # each forked worker counts in its own copy
-    original = synthetic_scared._write_frame
-
-    def failing(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 3:
-            raise OSError("disk full")
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(synthetic_scared, "_write_frame", failing)
-    with pytest.raises(OSError, match="disk full"):
-        write_scared(tmp_path / "scared", 1, 8, (16, 20), workers=2)
-    assert list(tmp_path.iterdir()) == []
 
 
 def test_write_scared_refuses_bad_workers(tmp_path):

@@ -23,13 +23,12 @@ stored and 6.2 mm inverted; no real SCARED folder has been checked.)
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from selfsup_depth.data.io import read_unchanged
-from selfsup_depth.data.scared import read_scared_pose
+from selfsup_depth.data.scared import SCAREDDataset, read_scared_pose
 
 __all__ = ["check_scared_pose_reading", "pose_reading_errors", "read_scene_points"]
 
@@ -141,23 +140,15 @@ def check_scared_pose_reading(
         **kwargs: `samples`, `seed` of :func:`pose_reading_errors`.
 
     Raises:
-        ValueError: for an unknown layout; FileNotFoundError for a missing file (named).
+        ValueError: for an unknown layout or a folder the layout cannot place; FileNotFoundError for a
+            missing file (named).
     """
-    if layout not in ("af", "endodac"):
-        raise ValueError(f"layout: expected 'af' or 'endodac', got {layout!r}")
-    root = Path(root)
-    if layout == "af":
-        base = root / folder / "image_02" / "data"
-        points_dir, poses_dir = base / "groundtruth", base / "frame_data"
-    else:
-        split = "train" if int(folder.split("/")[0].removeprefix("dataset") or 0) < 8 else "test"
-        points_dir, poses_dir = (
-            root / split / folder / "data" / "scene_points",
-            root / split / folder / "data" / "frame_data",
-        )
+    # The layout's paths come from the SCARED loader; an offset of 0 makes the split frame the file index.
+    lines = [f"{folder}\t{frame}\tl" for frame in (frame_a, frame_b)]
+    data = SCAREDDataset(root, lines, layout=layout, gt_index_offset=0, check_files=False)
     loaded = []
-    for frame in (frame_a, frame_b):
-        tiff, pose = points_dir / f"scene_points{frame:06d}.tiff", poses_dir / f"frame_data{frame:06d}.json"
+    for line in data.lines:
+        tiff, pose = data.depth_path(line), data._pose_path(line, 0)
         for path in (tiff, pose):
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: no such file")

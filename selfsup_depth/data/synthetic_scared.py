@@ -184,7 +184,7 @@ def _worker_job(
 
 
 def _run_in_pool(jobs: list[tuple], workers: int, progress, total: int) -> int:
-    """Run the render jobs in `workers` forked processes; the first error cancels the rest and is raised."""
+    """Run the render jobs in `workers` processes; the first error cancels the rest and is raised."""
     import multiprocessing
 
     done = 0
