@@ -78,6 +78,32 @@ def interleaved_medians(fns: dict, repeats: int) -> tuple[dict, dict]:
     return {name: (statistics.median(t), min(t)) for name, t in times.items()}, results
 
 
+def products_alone(V: torch.Tensor, P: torch.Tensor, Q: torch.Tensor, *, in_cache: bool):
+    """The two products with V that every iteration must do, in the layout the loop uses, 50 times.
+
+    No implementation built on these two kernels can be faster: this is the floor of our time, and
+    scikit-learn's time over it bounds the speed-up. ``in_cache``: an optimistic floor for a batch,
+    each product run B times in a row on the first matrix alone, so its V (or Vᵀ) stays in cache.
+    """
+    Vt = V.mT.contiguous()
+    Pt = P.mT.contiguous()
+    num, part = V.new_empty(V.shape[0], V.shape[1], K), V.new_empty(V.shape[0], V.shape[2], K)
+    if not in_cache:
+        def fn():
+            for _ in range(ITERS):
+                torch.bmm(V, Q.mT, out=num)
+                torch.bmm(Vt, Pt.mT, out=part)
+        return fn
+    V0, Vt0, Q0, Pt0 = V[:1], Vt[:1], Q[:1], Pt[:1]
+    def fn_cached():
+        for _ in range(ITERS):
+            for _ in range(V.shape[0]):
+                torch.bmm(V0, Q0.mT, out=num[:1])
+            for _ in range(V.shape[0]):
+                torch.bmm(Vt0, Pt0.mT, out=part[:1])
+    return fn_cached
+
+
 def run_case(name: str, batch: int, n: int, m: int, repeats: int) -> dict:
     V = planted_features(batch, n, m, seed=0)
     P0, Q0 = random_start(V, seed=1)
@@ -96,11 +122,13 @@ def run_case(name: str, batch: int, n: int, m: int, repeats: int) -> dict:
     def ours(method: str):
         return lambda: nmf(V_ours, K, method=method, iters=ITERS, tol=0, init=(P_ours, Q_ours))
 
+    contenders = {"sklearn": sklearn_fit, "lee_seung": ours("lee_seung"), "ding": ours("ding"),
+                  "floor": products_alone(V, P0, Q0, in_cache=False)}  # fmt: skip
+    if batch > 1:
+        contenders["floor_cached"] = products_alone(V, P0, Q0, in_cache=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        times, results = interleaved_medians(
-            {"sklearn": sklearn_fit, "lee_seung": ours("lee_seung"), "ding": ours("ding")}, repeats
-        )
+        times, results = interleaved_medians(contenders, repeats)
     t_sk, t_ls, t_ding = times["sklearn"], times["lee_seung"], times["ding"]
     sk_factors, res_ls, res_ding = results["sklearn"], results["lee_seung"], results["ding"]
     P_ours, Q_ours = res_ls.P.reshape(batch, n, K), res_ls.Q.reshape(batch, K, m)
@@ -120,6 +148,8 @@ def run_case(name: str, batch: int, n: int, m: int, repeats: int) -> dict:
         "max_rel_diff": float(np.max(np.abs(our_err - sk_err) / sk_err)),
         "p_diff": p_diff,
         "ding_orth": float(res_ding.orthogonality_error.max()),
+        "t_floor": times["floor"],
+        "t_floor_cached": times.get("floor_cached"),
         "repeats": repeats,
     }
 
@@ -153,6 +183,7 @@ def main() -> None:
     print("| case | V | scikit-learn mu | ours lee_seung | speed-up | ours ding | "
           "‖V−PQ‖ sklearn | ‖V−PQ‖ ours | rel. diff err / P | ding ‖QQᵀ−I‖ |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    bounds = []
 
     def cell(t: tuple[float, float]) -> str:
         return f"{t[0] * 1e3:.0f} ({t[1] * 1e3:.0f}) ms"
@@ -162,6 +193,19 @@ def main() -> None:
               f"{r['t_sk'][0] / r['t_ls'][0]:.2f}x ({r['t_sk'][1] / r['t_ls'][1]:.2f}x) | {cell(r['t_ding'])} | "
               f"{r['sk_err']:.3f} | {r['our_err']:.3f} | {r['max_rel_diff']:.0e} / {r['p_diff']:.0e} | "
               f"{r['ding_orth']:.3f} |")
+        bound = f"| {r['name']} | {r['shape']} | {cell(r['t_floor'])} | {r['t_sk'][0] / r['t_floor'][0]:.2f}x |"
+        if r["t_floor_cached"] is not None:
+            cached = r["t_floor_cached"]
+            bound += f" {cell(cached)} | {r['t_sk'][0] / cached[0]:.2f}x |"
+        else:
+            bound += " - | - |"
+        bounds.append(bound)
+    print("\nThe floor: the two products with V alone (V Qᵀ and Vᵀ (Pᵀ)ᵀ, MKL's fastest layouts), "
+          f"{ITERS} times; scikit-learn's time over it bounds the speed-up any implementation on these "
+          "kernels can reach. For a batch, also each product repeated on one matrix, so it stays in cache.\n")
+    print("| case | V | two products alone | bound on the speed-up | the same, in cache | bound, in cache |")
+    print("|---|---|---:|---:|---:|---:|")
+    print("\n".join(bounds))
     print("\nTimes: median (min) over the runs; speed-up: scikit-learn / ours lee_seung, of the medians "
           "(of the mins). ‖V−PQ‖: mean over the matrices, both evaluated in float64. rel. diff: the largest "
           "over the matrices, of the errors and of ‖P_ours − W_sklearn‖ / ‖W_sklearn‖.")

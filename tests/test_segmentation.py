@@ -453,6 +453,22 @@ def test_exception(call, error, match):
 def test_transposed_copy_is_exact_for_any_row_count():
     from selfsup_depth.segmentation.factorization import _transposed_copy
 
-    V = torch.rand(3, 301, 7, generator=torch.Generator().manual_seed(0))  # 301 = 2 blocks of 128 + 45
-    out = _transposed_copy(V)
-    assert out.is_contiguous() and torch.equal(out, V.mT)
+    V = torch.rand(3, 301, 7, generator=torch.Generator().manual_seed(0))
+    for rows in (None, 128, 64, 1):  # None: one block (7 columns); 301 = 2 x 128 + 45 = 4 x 64 + 45
+        out = _transposed_copy(V, rows)
+        assert out.is_contiguous() and torch.equal(out, V.mT)
+    V = torch.rand(1, 1000, 512, generator=torch.Generator().manual_seed(1))  # default: 128-row blocks
+    assert torch.equal(_transposed_copy(V), V.mT)
+
+
+@pytest.mark.parametrize(("batch", "n"), [(1, 20000), (1, 16 * 64 + 37), (1, 300), (3, 5000)])
+def test_gram_is_accurate_to_float32_rounding(batch, n):
+    # Pᵀ P over long n: the split (one matrix) or float64 (a batch) sum stays within a few float32
+    # ulps of the exact product, with a remainder of n not divisible by the split.
+    from selfsup_depth.segmentation.factorization import _gram
+
+    Pt = torch.rand(batch, 4, n, generator=torch.Generator().manual_seed(2))
+    exact = Pt.double() @ Pt.double().mT
+    out = _gram(Pt)
+    assert out.shape == (batch, 4, 4) and out.dtype == torch.float32
+    assert float((out.double() - exact).abs().max() / exact.abs().max()) < 3e-7

@@ -42,7 +42,11 @@ _RESIDUAL_ELEMENTS = 1 << 20
 #: On CPU, a transposed copy of V is made for runs of at least this many iterations.
 _TRANSPOSE_FROM_ITERS = 5
 #: Columns of Vᵀ per partial product in Pᵀ V on CPU (see `_Workspace.pt_v`).
-_CHUNK = 8192
+_CHUNK = 16384
+#: Bytes of V per block of `_transposed_copy` (per matrix), so a block's transpose stays in L2.
+_COPY_BLOCK_BYTES = 1 << 18
+#: Partial products of the Gram matrix Pᵀ P of one matrix (see `_gram`).
+_GRAM_SPLIT = 16
 
 
 @dataclass(frozen=True)
@@ -153,19 +157,29 @@ def _pt_v(P: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
 
 
 def _gram(Pt: torch.Tensor) -> torch.Tensor:
-    """Pᵀ P `(B, k, k)` from Pᵀ `(B, k, n)`, summed in float64: MKL's float32 sum of this long
-    reduction into a tiny output is off by ~1e-6 (14x numpy's), which 50 iterations amplify to 1e-4.
-    The float64 copy of Pᵀ is small (k rows)."""
+    """Pᵀ P `(B, k, k)` from Pᵀ `(B, k, n)`. MKL's float32 sum of this long reduction into a tiny
+    output is off by ~5e-7 to 1e-6 relative (7-14x numpy's), which 50 iterations amplify to 1e-4.
+    So the sum is split: one matrix in 16 partial products over n/16 columns (a view, no copy),
+    added at the end (error ~1e-7, 2.8x faster than float64 at n = 15360); a batch in float64 (its
+    copy of Pᵀ is small, k rows)."""
+    batch, k, n = Pt.shape
+    if batch == 1 and n >= _GRAM_SPLIT * 64:
+        head = n // _GRAM_SPLIT * _GRAM_SPLIT
+        parts = Pt[0, :, :head].view(k, _GRAM_SPLIT, head // _GRAM_SPLIT).transpose(0, 1)
+        out = torch.bmm(parts, parts.mT).sum(0, keepdim=True)
+        return out if head == n else out.add_(Pt[:, :, head:] @ Pt[:, :, head:].mT)
     d = Pt.double()
     return (d @ d.mT).to(Pt.dtype)
 
 
-def _transposed_copy(V: torch.Tensor, rows: int = 128) -> torch.Tensor:
-    """Vᵀ `(B, m, n)` contiguous, copied 128 rows of V at a time: each block's transpose stays in
-    cache, 1.9-2.6x faster on CPU than one strided copy of the whole (12.7 against 6.8 ms at
-    15360 x 256, 111 against 42 ms at 61440 x 512, 64 against 26 ms for 12 x 3840 x 512, on two
-    threads)."""
+def _transposed_copy(V: torch.Tensor, rows: int | None = None) -> torch.Tensor:
+    """Vᵀ `(B, m, n)`, copied a block of rows of V at a time (256 KiB of each matrix, at least 64
+    rows): each block's transpose stays in cache. On two threads this is 1.6-3.5x faster than one
+    strided copy (3.9 against 13.7 ms at 15360 x 256, 78 against 146 ms at 61440 x 512, 55 against
+    87 ms for 12 x 3840 x 512, about a third of which is the first touch of the new memory). `rows`
+    overrides the block height."""
     batch, n, m = V.shape
+    rows = rows if rows is not None else max(64, _COPY_BLOCK_BYTES // (m * V.element_size()))
     out = V.new_empty(batch, m, n)
     for start in range(0, n, rows):
         out[:, :, start : start + rows].copy_(V[:, start : start + rows].mT)
@@ -175,12 +189,12 @@ def _transposed_copy(V: torch.Tensor, rows: int = 128) -> torch.Tensor:
 class _Workspace:
     """Buffers of the loop, and on CPU Vᵀ `(B, m, n)` kept contiguous beside V.
 
-    The loop keeps P transposed, Pᵀ `(B, k, n)`: the small products and element-wise updates of P
-    run about 3x faster on k long rows than on n rows of k. On CPU, MKL computes a row-major matrix
-    times a transposed thin one (V Qᵀ from V and Q) at about 1.5-2x the rate of Pᵀ V with V
-    row-major, on one thread or two, so Pᵀ V is taken as (Vᵀ (Pᵀ)ᵀ)ᵀ from a transposed copy of V.
-    That copy (blocked, :func:`_transposed_copy`) costs about one to two iterations, so it is made for runs of at least
-    `_TRANSPOSE_FROM_ITERS` iterations.
+    The loop keeps P transposed, Pᵀ `(B, k, n)`: the small products and element-wise updates of P run
+    about 3x faster on k long rows than on n rows of k. On CPU, MKL computes a row-major matrix
+    times a transposed thin one (V Qᵀ from V and Q) at about 1.5-4x the rate of Pᵀ V with V
+    row-major, so Pᵀ V is taken as (Vᵀ (Pᵀ)ᵀ)ᵀ from a transposed copy of V (blocked,
+    :func:`_transposed_copy`). That copy costs about one to two iterations, so it is made for runs
+    of at least `_TRANSPOSE_FROM_ITERS` iterations.
     """
 
     def __init__(self, V: torch.Tensor, Pt: torch.Tensor, iters: int) -> None:
@@ -211,10 +225,10 @@ def _step(V, Pt, Q, s, method: str, eps_s: torch.Tensor, floor: float, work: _Wo
     """One multiplicative update of the normalised factors, in place: P (held as Pᵀ) first, then Q
     (scikit-learn's order for W, H). V is `s` times the normalised matrix, so every ratio has `s`
     folded into its denominator (and `eps_s` = eps·s is its floor)."""
-    torch.bmm(V, Q.mT, out=work.num)  # V Qᵀ (B, n, k), then transposed to (B, k, n)
-    num = work.num_t.copy_(work.num.mT)
+    torch.bmm(V, Q.mT, out=work.num)  # V Qᵀ (B, n, k)
     den = torch.bmm((Q @ Q.mT).mul_(s), Pt, out=work.den)  # (P Q Qᵀ)ᵀ, as Q Qᵀ is symmetric
-    Pt.mul_(num.div_(den.clamp_min_(eps_s))).clamp_min_(floor)
+    ratio = torch.div(work.num.mT, den.clamp_min_(eps_s), out=work.num_t)  # transposed to (B, k, n)
+    Pt.mul_(ratio).clamp_min_(floor)
     PtV = work.pt_v(Pt, V)
     if method == "lee_seung":
         Q.mul_(PtV.div_((_gram(Pt).mul_(s) @ Q).clamp_min_(eps_s))).clamp_min_(floor)
