@@ -69,6 +69,27 @@ def test_trains_two_epochs_with_logs_validation_and_checkpoint(tmp_path):
     assert torch.equal(state["model"]["nets.depth.0.weight"], recipe.nets["depth"][0].weight.detach())
 
 
+def test_progress_bar_counts_the_epochs_and_steps_that_max_steps_leaves(tmp_path, capsys):
+    # 4 steps per epoch, 20 epochs, but max_steps=6: the bars read epoch 1/2 (4 steps), 2/2 (2 steps).
+    config = trainer_config(tmp_path, progress=True, epochs=20, max_steps=6)
+    result = Trainer(make_recipe(), ToyDataset(), config).fit()
+    assert (result.global_step, result.stop_reason) == (6, "max_steps")
+    err = capsys.readouterr().err
+    assert "epoch 1/2" in err and "4/4" in err and "epoch 2/2" in err and "2/2 [" in err
+    assert "/20" not in err
+
+
+def test_progress_span_without_and_with_max_steps():
+    from selfsup_depth.engine.settings import Position
+    from selfsup_depth.engine.trainer import _progress_span
+
+    assert _progress_span(Position(0, 0, 0, 0), 22, 20, None) == (20, 22)
+    assert _progress_span(Position(0, 0, 0, 0), 22, 20, 150) == (7, 22)  # ceil(150 / 22) = 7 epochs
+    assert _progress_span(Position(6, 0, 132, 0), 22, 20, 150) == (7, 18)  # the last epoch: 18 steps
+    assert _progress_span(Position(6, 5, 137, 0), 22, 20, 150) == (7, 18)  # resumed in it: still 18
+    assert _progress_span(Position(2, 0, 44, 0), 22, 3, 1000) == (3, 22)  # epochs end the run first
+
+
 def test_train_function_takes_settings_as_keywords(tmp_path):
     result = train(make_recipe(), ToyDataset(n=4), trainer_config(tmp_path), epochs=1, max_steps=1)
     assert (result.global_step, result.stop_reason) == (1, "max_steps")

@@ -473,10 +473,11 @@ class Trainer:
         sampler.set_epoch(position.epoch)
         sampler.set_start(position.step_in_epoch * self.batch_size)  # skip what a resumed epoch already saw
         loader.generator.manual_seed(epoch_seed(config.seed, position.epoch, context.rank))
+        epochs_shown, total = _progress_span(position, steps_per_epoch, epochs, config.max_steps)
         bar = tqdm(
-            total=steps_per_epoch,
+            total=total,
             initial=position.step_in_epoch,
-            desc=f"epoch {position.epoch + 1}/{epochs}",
+            desc=f"epoch {position.epoch + 1}/{epochs_shown}",
             disable=not (config.progress and context.is_main),
             dynamic_ncols=True,
         )
@@ -513,6 +514,18 @@ class Trainer:
                 self._save(position)
         bar.close()
         return stop_reason
+
+
+def _progress_span(position: Position, steps_per_epoch: int, epochs: int, max_steps: int | None) -> tuple[int, int]:
+    """What the progress bar of the current epoch shows: the number of epochs the run will train
+    and the steps of this epoch it will take, both cut short where `max_steps` ends the run first
+    (a 150-step run of 22-step epochs shows ``epoch 1/7`` and a last bar of 18 steps, not
+    ``epoch 1/20``)."""
+    if max_steps is None:
+        return epochs, steps_per_epoch
+    epochs_shown = max(position.epoch + 1, min(epochs, math.ceil(max_steps / steps_per_epoch)))
+    left = max_steps - position.global_step  # steps still to run in the whole job
+    return epochs_shown, max(position.step_in_epoch, min(steps_per_epoch, position.step_in_epoch + left))
 
 
 class _Interval:
