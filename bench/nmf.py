@@ -81,9 +81,10 @@ def interleaved_medians(fns: dict, repeats: int) -> tuple[dict, dict]:
 def products_alone(V: torch.Tensor, P: torch.Tensor, Q: torch.Tensor, *, in_cache: bool):
     """The two products with V that every iteration must do, in the layout the loop uses, 50 times.
 
-    No implementation built on these two kernels can be faster: this is the floor of our time, and
-    scikit-learn's time over it bounds the speed-up. ``in_cache``: an optimistic floor for a batch,
-    each product run B times in a row on the first matrix alone, so its V (or Vᵀ) stays in cache.
+    This is the floor of our loop's time (two products over the whole batch from V and Vᵀ in
+    memory), and scikit-learn's time over it bounds our speed-up. ``in_cache``: an optimistic floor
+    for a batch, each product run B times in a row on the first matrix alone, so its V (or Vᵀ)
+    stays in cache: the best case of any loop order or blocking built on these kernels.
     """
     Vt = V.mT.contiguous()
     Pt = P.mT.contiguous()
@@ -201,8 +202,8 @@ def main() -> None:
             bound += " - | - |"
         bounds.append(bound)
     print("\nThe floor: the two products with V alone (V Qᵀ and Vᵀ (Pᵀ)ᵀ, MKL's fastest layouts), "
-          f"{ITERS} times; scikit-learn's time over it bounds the speed-up any implementation on these "
-          "kernels can reach. For a batch, also each product repeated on one matrix, so it stays in cache.\n")
+          f"{ITERS} times; scikit-learn's time over it bounds the speed-up of this loop. For a batch, also "
+          "each product repeated on one matrix, so it stays in cache (the best case of any blocking).\n")
     print("| case | V | two products alone | bound on the speed-up | the same, in cache | bound, in cache |")
     print("|---|---|---:|---:|---:|---:|")
     print("\n".join(bounds))

@@ -88,6 +88,9 @@ def test_progress_span_without_and_with_max_steps():
     assert _progress_span(Position(6, 0, 132, 0), 22, 20, 150) == (7, 18)  # the last epoch: 18 steps
     assert _progress_span(Position(6, 5, 137, 0), 22, 20, 150) == (7, 18)  # resumed in it: still 18
     assert _progress_span(Position(2, 0, 44, 0), 22, 3, 1000) == (3, 22)  # epochs end the run first
+    # resumed after 5 epochs of 10 steps with 22-step epochs: 100 steps left, 5 more epochs (12 in the last)
+    assert _progress_span(Position(5, 0, 50, 0), 22, 20, 150) == (10, 22)
+    assert _progress_span(Position(9, 0, 138, 0), 22, 20, 150) == (10, 12)
 
 
 def test_train_function_takes_settings_as_keywords(tmp_path):

@@ -472,3 +472,20 @@ def test_gram_is_accurate_to_float32_rounding(batch, n):
     out = _gram(Pt)
     assert out.shape == (batch, 4, 4) and out.dtype == torch.float32
     assert float((out.double() - exact).abs().max() / exact.abs().max()) < 3e-7
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_chunked_pt_v_gives_the_same_factors(method, monkeypatch):
+    # Pᵀ V is summed in chunks of _CHUNK rows on CPU; the chunked path (n > _CHUNK) must give the
+    # factors of the single product, for one matrix and a batch (300 = 2 x 128 + 44).
+    from selfsup_depth.segmentation import factorization
+
+    V, P0, Q0 = sklearn_start(300, 12, 3, torch.float64)
+    Vb, P0b, Q0b = V.expand(2, 300, 12), P0.expand(2, 300, 3), Q0.expand(2, 3, 12)
+    whole = nmf(V, 3, method=method, iters=20, tol=0, init=(P0, Q0))
+    monkeypatch.setattr(factorization, "_CHUNK", 128)
+    chunked = nmf(V, 3, method=method, iters=20, tol=0, init=(P0, Q0))
+    batched = nmf(Vb, 3, method=method, iters=20, tol=0, init=(P0b, Q0b))
+    for out in (chunked, batched):
+        torch.testing.assert_close(out.P.reshape(-1, 300, 3)[0], whole.P, rtol=1e-12, atol=0)
+        torch.testing.assert_close(out.Q.reshape(-1, 3, 12)[-1], whole.Q, rtol=1e-12, atol=0)

@@ -523,9 +523,11 @@ def _progress_span(position: Position, steps_per_epoch: int, epochs: int, max_st
     ``epoch 1/20``)."""
     if max_steps is None:
         return epochs, steps_per_epoch
-    epochs_shown = max(position.epoch + 1, min(epochs, math.ceil(max_steps / steps_per_epoch)))
-    left = max_steps - position.global_step  # steps still to run in the whole job
-    return epochs_shown, max(position.step_in_epoch, min(steps_per_epoch, position.step_in_epoch + left))
+    left = max(0, max_steps - position.global_step)  # steps still to run in the whole job
+    # from where the run stands, not max_steps / steps_per_epoch: a resumed run may have changed
+    # its batch size or process count, and so its steps per epoch
+    epochs_shown = min(epochs, position.epoch + max(1, math.ceil((position.step_in_epoch + left) / steps_per_epoch)))
+    return epochs_shown, min(steps_per_epoch, position.step_in_epoch + left)
 
 
 class _Interval:

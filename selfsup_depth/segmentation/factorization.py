@@ -43,7 +43,7 @@ _RESIDUAL_ELEMENTS = 1 << 20
 _TRANSPOSE_FROM_ITERS = 5
 #: Columns of Vᵀ per partial product in Pᵀ V on CPU (see `_Workspace.pt_v`).
 _CHUNK = 16384
-#: Bytes of V per block of `_transposed_copy` (per matrix), so a block's transpose stays in L2.
+#: Bytes of each matrix of V per block of `_transposed_copy` (a batch's block is B times this).
 _COPY_BLOCK_BYTES = 1 << 18
 #: Partial products of the Gram matrix Pᵀ P of one matrix (see `_gram`).
 _GRAM_SPLIT = 16
@@ -158,12 +158,13 @@ def _pt_v(P: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
 
 def _gram(Pt: torch.Tensor) -> torch.Tensor:
     """Pᵀ P `(B, k, k)` from Pᵀ `(B, k, n)`. MKL's float32 sum of this long reduction into a tiny
-    output is off by ~5e-7 to 1e-6 relative (7-14x numpy's), which 50 iterations amplify to 1e-4.
-    So the sum is split: one matrix in 16 partial products over n/16 columns (a view, no copy),
-    added at the end (error ~1e-7, 2.8x faster than float64 at n = 15360); a batch in float64 (its
-    copy of Pᵀ is small, k rows)."""
+    output is off by ~5e-7 to 1e-6 relative (7-14x numpy's), an error that 50 iterations amplify
+    (an earlier version measured 1e-6 growing to 1e-4 in P). So on CPU one contiguous matrix is
+    summed as 16 partial products over n/16 columns (a view, no copy), added at the end (error
+    ~1e-7, 2.8x faster than float64 at n = 15360); a batch, and any matrix on other devices, in
+    float64 (its copy of Pᵀ is small, k rows)."""
     batch, k, n = Pt.shape
-    if batch == 1 and n >= _GRAM_SPLIT * 64:
+    if batch == 1 and n >= _GRAM_SPLIT * 64 and Pt.device.type == "cpu" and Pt.is_contiguous():
         head = n // _GRAM_SPLIT * _GRAM_SPLIT
         parts = Pt[0, :, :head].view(k, _GRAM_SPLIT, head // _GRAM_SPLIT).transpose(0, 1)
         out = torch.bmm(parts, parts.mT).sum(0, keepdim=True)
@@ -211,7 +212,8 @@ class _Workspace:
     def pt_v(self, Pt: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
         """Pᵀ V `(B, k, m)` (on CPU a transposed view of a contiguous (B, m, k)). On CPU the sum over
         n is split in chunks of `_CHUNK` whose partial products are added at the end: MKL's float32
-        sum over all n at once is off by ~8e-7 at n = 61440, the chunked one by ~1e-7."""
+        sum over all n at once is off by ~8e-7 (relative) at n = 61440, in chunks of 16384 by ~2e-7;
+        a single product over n = 15360 is off by ~4e-7."""
         if self.Vt is None:
             return _pt_v(Pt.mT, V)
         if len(self.chunks) == 1:
