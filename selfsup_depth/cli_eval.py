@@ -51,12 +51,12 @@ def _parse_scaling(text: str) -> str | float:
 def _parse_crop(text: str | None) -> tuple[int, int, int, int] | str | None:
     if text is None:
         return "default"
-    if text.lower() == "none":
-        return None
+    if text.lower() in ("none", "endodac"):
+        return None if text.lower() == "none" else "endodac"
     try:
         x0, y0, x1, y1 = (int(v) for v in text.split(","))
     except ValueError:
-        raise ValueError(f"--crop: expected 'none' or x0,y0,x1,y1 in pixels, got {text!r}") from None
+        raise ValueError(f"--crop: expected 'none', 'endodac' or x0,y0,x1,y1 in pixels, got {text!r}") from None
     return x0, y0, x1, y1
 
 
@@ -88,7 +88,8 @@ def add_evaluate_parser(subparsers: argparse._SubParsersAction) -> argparse.Argu
     parser.add_argument("--min-depth", type=float, help="ground-truth floor (default: the dataset's protocol)")
     parser.add_argument("--max-depth", type=float, help="depth cap (default: the dataset's, e.g. 150 mm for SCARED)")
     parser.add_argument("--scaling", default="median", help="'median' (default), 'none' or a fixed factor")
-    parser.add_argument("--crop", help="'none' or x0,y0,x1,y1 of the stored frames (default: C3VD's box for c3vd)")
+    parser.add_argument("--crop", help="'none', x0,y0,x1,y1 of the stored frames, or 'endodac' (Hamlyn: columns "
+                        "180:590 of sequences above 13) (default: C3VD's box for c3vd)")
     parser.add_argument("--servct-mask", default="noc", choices=("noc", "all"), help="SERV-CT occlusion mask")
     parser.add_argument("--per-frame", help="per-frame CSV (default: the JSON report's name with .csv)")
     parser.add_argument("--label", help="the method name in the printed table row (default: the recipe)")
@@ -173,6 +174,8 @@ def run_evaluate(
         _check_free([output, per_frame], args.overwrite)
         recipe, state = load_recipe(checkpoint, recipe=args.recipe, recipes=recipes, create_recipe=create_recipe)
         crop = _parse_crop(args.crop)
+        if crop == "endodac" and args.data != "hamlyn":
+            raise ValueError(f"--crop endodac: only for --data hamlyn, got --data {args.data}")
         known = args.data if args.data in PROTOCOLS else "scared"  # injected datasets: the SCARED protocol
         protocol = get_protocol(known, min_depth=args.min_depth, max_depth=args.max_depth,
                                 scaling=_parse_scaling(args.scaling))

@@ -60,14 +60,15 @@ class EvalProtocol:
         min_depth: ground-truth floor (exclusive) and prediction clamp, dataset unit.
         max_depth: cap (exclusive for the ground truth, clamp for the prediction), dataset unit.
         scaling: ``"median"`` (per-frame median scaling), ``"none"`` or a fixed factor.
-        crop: box `(x0, y0, x1, y1)` of the stored frames that is evaluated, or None for all.
+        crop: box `(x0, y0, x1, y1)` of the stored frames that is evaluated, None for all, or
+            ``"endodac"`` (Hamlyn only: EndoDAC's columns 180:590 of sequences above 13).
         source: where the numbers come from.
     """
 
     min_depth: float = 1e-3
     max_depth: float = 150.0
     scaling: str | float = "median"
-    crop: tuple[int, int, int, int] | None = None
+    crop: tuple[int, int, int, int] | str | None = None
     source: str = ""
 
 

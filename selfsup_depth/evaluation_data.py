@@ -93,7 +93,7 @@ def depth_eval_dataset(
     root: str | Path | None,
     split: str = "test",
     config: Any = None,
-    crop: tuple[int, int, int, int] | None = None,
+    crop: tuple[int, int, int, int] | str | None = None,
     servct_mask: str = "noc",
     synthetic_frames: int | None = None,
     synthetic_sequences: int | None = None,
@@ -105,7 +105,8 @@ def depth_eval_dataset(
         root: the data folder (unused for ``"synthetic"``).
         split: a split name or file (see the module docstring).
         config: a recipe config (its ``height`` and ``width`` are the network's input size).
-        crop: box `(x0, y0, x1, y1)` of the stored frames to evaluate (C3VD: EndoDAC's box).
+        crop: box `(x0, y0, x1, y1)` of the stored frames to evaluate (C3VD: EndoDAC's box), or
+            ``"endodac"`` for Hamlyn (see :class:`~selfsup_depth.data.endoscopy.HamlynDataset`).
         servct_mask: ``"noc"`` (leave out every occlusion class) or ``"all"``.
         synthetic_frames: frames per synthetic sequence (default 24).
         synthetic_sequences: synthetic test sequences (default 1).

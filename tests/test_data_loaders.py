@@ -18,6 +18,7 @@ from torch.utils.data import DataLoader, default_collate
 
 from selfsup_depth.data.base import FrameSequenceDataset
 from selfsup_depth.data.endoscopy import (
+    HAMLYN_ENDODAC_COLUMNS,
     C3VDDataset,
     EndoSLAMUnityDataset,
     HamlynDataset,
@@ -432,6 +433,29 @@ def test_hamlyn_uint16_mm_names_discovery_and_intrinsics(tmp_path):
     assert sample["paths"][1].endswith("rectified14/image01/0000000003.jpg")
     assert torch.allclose(sample["K_norm"][0], torch.tensor([300 / W, 0, 20 / W]))
     assert abs(float(data[0]["K_norm"][0, 0]) - 383.19 / W) < 1e-5  # rectified01 fallback
+
+
+def test_hamlyn_endodac_crop_cuts_columns_of_sequences_above_13_only(tmp_path):
+    # rectified13 keeps its whole 24x40 frame; rectified14 (24x640) keeps columns 180:590, all rows.
+    sizes = {"rectified13": (24, 40), "rectified14": (24, 640)}
+    for sequence, (h, w) in sizes.items():
+        for frame in range(3):
+            write_rgb(tmp_path / sequence / "image01" / f"{frame:010d}.jpg", frame_rgb(frame, h, w))
+            depth = np.tile(np.arange(w, dtype=np.uint16)[None, :] + 1, (h, 1))  # depth = column + 1 mm
+            (tmp_path / sequence / "depth01").mkdir(exist_ok=True)
+            assert cv2.imwrite(str(tmp_path / sequence / "depth01" / f"{frame:010d}.png"), depth)
+        (tmp_path / sequence / "intrinsics.txt").write_text(f"300 0 {w / 2}\n0 300 12\n0 0 1\n")
+    data = HamlynDataset(tmp_path, crop="endodac", **small())
+    by_sequence = {data.lines[i].folder: data[i] for i in range(len(data))}
+    whole, cut = by_sequence["rectified13"], by_sequence["rectified14"]
+    assert whole["depth_gt"].shape == (1, 24, 40) and float(whole["depth_gt"][0, 0, 0]) == 1.0
+    x0, x1 = HAMLYN_ENDODAC_COLUMNS
+    assert cut["depth_gt"].shape == (1, 24, x1 - x0)
+    assert float(cut["depth_gt"][0, 0, 0]) == x0 + 1 and float(cut["depth_gt"][0, 0, -1]) == x1
+    # K follows the crop: cx moves by -180 px, then is normalised by the 410-px width.
+    assert torch.allclose(cut["K_norm"][0], torch.tensor([300 / (x1 - x0), 0, (320 - x0) / (x1 - x0)]))
+    with pytest.raises(ValueError, match=r"crop: expected 'endodac'"):
+        HamlynDataset(tmp_path, crop="EndoDAC", **small())
 
 
 def test_endoslam_unity_depth_from_red_channel(tmp_path):

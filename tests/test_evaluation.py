@@ -240,6 +240,8 @@ def test_cli_evaluate_scared_writes_json_and_per_frame_csv(tmp_path, checkpoint,
         (lambda d, c: c, ["--recipe", "mdass"], "was written by recipe 'monodepth2', but --recipe asks for 'mdass'"),
         (lambda d, c: c, ["--data", "scared", "--data-root", "/no/such/folder"], "'/no/such/folder' is not a folder"),
         (lambda d, c: c, ["--data", "kitti", "--data-root", "."], "--data: expected one of"),
+        (lambda d, c: c, ["--data", "synthetic", "--crop", "endodac"], "--crop endodac: only for --data hamlyn"),
+        (lambda d, c: c, ["--data", "synthetic", "--crop", "1,2"], "--crop: expected 'none', 'endodac' or x0,y0"),
     ],
 )
 def test_cli_evaluate_bad_inputs_say_what_and_where(tmp_path, checkpoint, capsys, make, extra, message):

@@ -4,6 +4,7 @@ from selfsup_depth.data.base import FrameSequenceDataset
 from selfsup_depth.data.endoscopy import (
     C3VD_EVAL_CROP,
     C3VD_PINHOLE_K,
+    HAMLYN_ENDODAC_COLUMNS,
     HAMLYN_RECTIFIED01_K,
     C3VDDataset,
     EndoSLAMUnityDataset,
@@ -21,6 +22,7 @@ __all__ = [
     "C3VD_EVAL_CROP",
     "C3VD_PINHOLE_K",
     "DATASETS",
+    "HAMLYN_ENDODAC_COLUMNS",
     "HAMLYN_RECTIFIED01_K",
     "SCARED_K_NORM",
     "C3VDDataset",

@@ -297,13 +297,19 @@ class FrameSequenceDataset(Dataset):
             sample = self._build(line)
         return self.transform(sample) if self.transform is not None else sample
 
-    def _crop_box(self, image_size: tuple[int, int], path: Path) -> tuple[int, int, int, int]:
+    def line_crop(self, line: SplitLine, image_size: tuple[int, int]) -> tuple[int, int, int, int] | None:
+        """The crop box `(x0, y0, x1, y1)` of one split line's frames, or `None` for the whole frame;
+        the `crop` argument by default (a format may crop some sequences only)."""
+        return self.crop
+
+    def _crop_box(self, image_size: tuple[int, int], path: Path, line: SplitLine) -> tuple[int, int, int, int]:
         height, width = image_size
-        if self.crop is None:
+        crop = self.line_crop(line, image_size)
+        if crop is None:
             return 0, 0, width, height
-        x0, y0, x1, y1 = self.crop
+        x0, y0, x1, y1 = crop
         if x1 > width or y1 > height:
-            raise ValueError(f"{str(path)!r}: crop {self.crop} does not fit the {height}x{width} frame")
+            raise ValueError(f"{str(path)!r}: crop {crop} does not fit the {height}x{width} frame")
         return x0, y0, x1, y1
 
     def _pyramid(self, image_bgr: np.ndarray) -> dict[int, torch.Tensor]:
@@ -318,7 +324,7 @@ class FrameSequenceDataset(Dataset):
         target_path = self.image_path(line, 0)
         target = read_bgr(target_path)
         image_size = target.shape[:2]
-        x0, y0, x1, y1 = box = self._crop_box(image_size, target_path)
+        x0, y0, x1, y1 = box = self._crop_box(image_size, target_path, line)
         frames, paths = {}, {}
         for offset in self.frame_ids:
             path = self.image_path(line, offset)

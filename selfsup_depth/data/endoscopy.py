@@ -32,6 +32,7 @@ from selfsup_depth.data.splits import SplitLine
 __all__ = [
     "C3VD_EVAL_CROP",
     "C3VD_PINHOLE_K",
+    "HAMLYN_ENDODAC_COLUMNS",
     "HAMLYN_RECTIFIED01_K",
     "C3VDDataset",
     "EndoSLAMUnityDataset",
@@ -45,6 +46,10 @@ logger = logging.getLogger(__name__)
 
 HAMLYN_RECTIFIED01_K = np.array([[383.19, 0.0, 155.97], [0.0, 383.19, 124.33], [0.0, 0.0, 1.0]])
 """Pixel K of Hamlyn ``rectified01`` as quoted by third-party code; the fallback when none is given."""
+
+HAMLYN_ENDODAC_COLUMNS = (180, 590)
+"""Columns `[x0, x1)` that EndoDAC keeps of Hamlyn sequences numbered above 13 (every row is kept):
+``HamlynDataset(crop="endodac")``."""
 
 C3VD_PINHOLE_K = np.array([[769.244, 0.0, 678.545], [0.0, 769.244, 542.976], [0.0, 0.0, 1.0]])
 """Paraxial pinhole approximation of C3VD's omnidirectional model at 1350x1080 (f = a0, centre cx, cy)."""
@@ -235,7 +240,9 @@ class HamlynDataset(FrameSequenceDataset):
     ``depth01/<same>.png`` (uint16 mm). Split lines: ``rectified01 123 l``. K: `K` if given, else
     ``rectifiedNN/intrinsics.txt`` if present (see :func:`~selfsup_depth.data.io.read_intrinsics_text`),
     else :data:`HAMLYN_RECTIFIED01_K` with a logged warning. `split=None` lists every sequence
-    except `exclude` (``rectified09`` by convention).
+    except `exclude` (``rectified09`` by convention). ``crop="endodac"`` crops as EndoDAC does:
+    columns :data:`HAMLYN_ENDODAC_COLUMNS` (180:590) and every row, of sequences numbered above 13
+    only; a box crops every sequence.
 
     Examples:
         >>> import tempfile, cv2
@@ -254,13 +261,27 @@ class HamlynDataset(FrameSequenceDataset):
 
     def __init__(
         self, root: str | os.PathLike, split: Split = None, *, K: np.ndarray | None = None,
-        exclude: Sequence[str] = ("rectified09",), img_ext: str = ".jpg", **kwargs: Any,
+        exclude: Sequence[str] = ("rectified09",), img_ext: str = ".jpg",
+        crop: tuple[int, int, int, int] | str | None = None, **kwargs: Any,
     ) -> None:
+        self.endodac_crop = isinstance(crop, str)
+        if self.endodac_crop and crop != "endodac":
+            raise ValueError(f"crop: expected 'endodac', a box (x0, y0, x1, y1) or None, got {crop!r}")
+        kwargs["crop"] = None if self.endodac_crop else crop
         self.K = None if K is None else np.asarray(K, dtype=np.float64)
         self.exclude = tuple(exclude)
         self.img_ext = img_ext
         self._K_cache: dict[str, np.ndarray] = {}
         super().__init__(root, split, **kwargs)
+
+    def line_crop(self, line: SplitLine, image_size: tuple[int, int]) -> tuple[int, int, int, int] | None:
+        if not self.endodac_crop:
+            return self.crop
+        number = re.search(r"(\d+)$", line.folder)
+        if number is None or int(number.group(1)) <= 13:
+            return None
+        x0, x1 = HAMLYN_ENDODAC_COLUMNS
+        return x0, 0, x1, image_size[0]
 
     def image_path(self, line: SplitLine, offset: int) -> Path:
         folder = "image01" if line.side == "l" else "image02"
