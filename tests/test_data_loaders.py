@@ -231,6 +231,8 @@ def test_scared_af_sample_values_offsets_and_paths(tmp_path):
     expected_rel = camera_pose(3) @ np.linalg.inv(camera_pose(2))
     assert torch.allclose(sample["T_src_from_tgt"][1], torch.tensor(expected_rel, dtype=torch.float32), atol=1e-6)
     assert (sample["sequence"], sample["frame_index"], sample["side"]) == ("dataset1/keyframe1", 3, "l")
+    assert str(data.pose_path(data.lines[0])).endswith("image_02/data/frame_data/frame_data000002.json")
+    assert data.pose_path(data.lines[0], 1).name == "frame_data000003.json"
     batch = default_collate([sample, data[0]])
     assert batch["color"][-1][2].shape == (2, 3, 4, 5) and batch["K"][1].shape == (2, 3, 3)
     assert batch["paths"][0] == [sample["paths"][0]] * 2
@@ -256,6 +258,7 @@ def test_scared_endodac_layout_train_test_and_index(tmp_path):
     assert "/test/dataset9/keyframe2/data/left/frame_data000002.png" in second["paths"][0]
     assert torch.allclose(first["color"][-1][0][0], torch.zeros(16, 20))  # frame_data000000: index 0
     assert first["depth_path"].endswith("data/scene_points/scene_points000001.tiff")
+    assert str(data.pose_path(data.lines[0])).endswith("train/dataset3/keyframe2/data/frame_data/frame_data000001.json")
     assert first["depth_gt"][0, 9, 9] == 101.0
     with pytest.raises(ValueError, match=r"datasetN.*<lines>:1"):
         SCAREDDataset(tmp_path, ["keyframe2 2 l"], layout="endodac")

@@ -217,17 +217,18 @@ class SCAREDDataset(FrameSequenceDataset):
     def depth_path(self, line: SplitLine) -> Path:
         return self._gt_folder(line, "depth") / f"scene_points{line.frame + self.gt_index_offset:06d}.tiff"
 
-    def _pose_path(self, line: SplitLine, offset: int) -> Path:
+    def pose_path(self, line: SplitLine, offset: int = 0) -> Path:
+        """The ``frame_data*.json`` (K and ``camera-pose``) of frame ``line.frame + offset``."""
         return self._gt_folder(line, "frame_data") / f"frame_data{line.frame + offset + self.gt_index_offset:06d}.json"
 
     def read_depth(self, path: Path, line: SplitLine) -> tuple[np.ndarray, None]:
         return read_scared_depth(path, view="left" if line.side == "l" else "right"), None
 
     def pose(self, line: SplitLine, offset: int) -> np.ndarray:
-        return read_scared_pose(self._pose_path(line, offset))
+        return read_scared_pose(self.pose_path(line, offset))
 
     def extra_files(self, line: SplitLine) -> list[Path]:
-        return [self._pose_path(line, offset) for offset in self.frame_ids] if self.load_pose else []
+        return [self.pose_path(line, offset) for offset in self.frame_ids] if self.load_pose else []
 
     def pixel_intrinsics(self, line: SplitLine, image_size: tuple[int, int]) -> np.ndarray:
         height, width = image_size

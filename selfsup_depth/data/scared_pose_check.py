@@ -148,7 +148,7 @@ def check_scared_pose_reading(
     data = SCAREDDataset(root, lines, layout=layout, gt_index_offset=0, check_files=False)
     loaded = []
     for line in data.lines:
-        tiff, pose = data.depth_path(line), data._pose_path(line, 0)
+        tiff, pose = data.depth_path(line), data.pose_path(line)
         for path in (tiff, pose):
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: no such file")
