@@ -51,8 +51,10 @@ def _parse_scaling(text: str) -> str | float:
 def _parse_crop(text: str | None) -> tuple[int, int, int, int] | str | None:
     if text is None:
         return "default"
-    if text.lower() in ("none", "endodac"):
-        return None if text.lower() == "none" else "endodac"
+    if text.lower() == "none":
+        return None
+    if text.lower() == "endodac":
+        return "endodac"
     try:
         x0, y0, x1, y1 = (int(v) for v in text.split(","))
     except ValueError:

@@ -39,7 +39,7 @@ from selfsup_depth.data.base import FrameSequenceDataset, Sample, Split
 from selfsup_depth.data.io import read_unchanged
 from selfsup_depth.data.splits import SplitLine
 
-__all__ = ["SCARED_K_NORM", "SCAREDDataset", "read_scared_depth", "read_scared_pose"]
+__all__ = ["SCARED_K_NORM", "SCAREDDataset", "read_scared_depth", "read_scared_pose", "read_scene_points_view"]
 
 SCARED_K_NORM = np.array([[0.82, 0.0, 0.5], [0.0, 1.02, 0.5], [0.0, 0.0, 1.0]])
 """AF-SfMLearner's normalised intrinsics for all of SCARED (about 1050 x 1044 px at 1280x1024)."""
@@ -77,20 +77,32 @@ def read_scared_depth(path: str | os.PathLike, *, view: str = "left", doubled: b
         ...     read_scared_depth(f"{tmp}/p.tiff").tolist()
         [[0.0, 50.0, 50.0], [50.0, 50.0, 50.0]]
     """
+    z = read_scene_points_view(path, view=view, doubled=doubled)[:, :, 2].astype(np.float32)
+    z[~(np.isfinite(z) & (z > 0))] = 0.0
+    return z
+
+
+def read_scene_points_view(path: str | os.PathLike, *, view: str = "left", doubled: bool = True) -> np.ndarray:
+    """One view of a SCARED scene-points TIFF, `(H, W, 3)` X, Y, Z in mm in file order (OpenCV's
+    reversed channels put back; see :func:`read_scared_depth`), unknown pixels as stored (NaN or 0).
+
+    Raises:
+        FileNotFoundError: if the file does not exist.
+        ValueError: a bad `view`, a file that is not a float 3- or 4-channel image, or a doubled TIFF
+            with an odd height.
+    """
     if view not in ("left", "right"):
         raise ValueError(f"view: expected 'left' or 'right', got {view!r}")
     points = read_unchanged(path)
     if points.ndim != 3 or points.shape[2] not in (3, 4) or points.dtype.kind != "f":
         raise ValueError(f"{str(path)!r}: expected a float X, Y, Z image, got {points.dtype} of shape {points.shape}")
-    z = points[:, :, 0]  # the file's third channel (see the docstring)
     if doubled:
-        if z.shape[0] % 2:
-            raise ValueError(f"{str(path)!r}: a two-view scene-points image needs an even height, got {z.shape[0]}")
-        half = z.shape[0] // 2
-        z = z[:half] if view == "left" else z[half:]
-    z = z.astype(np.float32)
-    z[~(np.isfinite(z) & (z > 0))] = 0.0
-    return z
+        height = points.shape[0]
+        if height % 2:
+            raise ValueError(f"{str(path)!r}: a two-view scene-points image needs an even height, got {height}")
+        half = height // 2
+        points = points[:half] if view == "left" else points[half:]
+    return points[:, :, 2::-1]  # OpenCV reads X, Y, Z (, A) as Z, Y, X (, A)
 
 
 def read_scared_pose(path: str | os.PathLike) -> np.ndarray:

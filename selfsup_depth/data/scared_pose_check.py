@@ -27,27 +27,20 @@ import os
 import numpy as np
 import torch
 
-from selfsup_depth.data.io import read_unchanged
-from selfsup_depth.data.scared import SCAREDDataset, read_scared_pose
+from selfsup_depth.data.scared import SCAREDDataset, read_scared_pose, read_scene_points_view
 
 __all__ = ["check_scared_pose_reading", "pose_reading_errors", "read_scene_points"]
 
 
-def read_scene_points(path: str | os.PathLike, *, doubled: bool = True) -> np.ndarray:
-    """The left view's points `(N, 3)` float64 (X, Y, Z in mm, camera frame) of a scene-points TIFF.
-
-    Unknown pixels (NaN, or the zero vector of the interpolated sequences) are dropped. OpenCV reads
-    the channels reversed, so they are put back in file order (X, Y, Z) here.
+def read_scene_points(path: str | os.PathLike, *, view: str = "left", doubled: bool = True) -> np.ndarray:
+    """The known points `(N, 3)` float64 (X, Y, Z in mm, camera frame) of one view of a scene-points
+    TIFF (:func:`~selfsup_depth.data.scared.read_scene_points_view`), row-major; unknown pixels (NaN,
+    or the zero vector of the interpolated sequences) are dropped.
 
     Raises:
-        ValueError: if the file is not a float 3-channel image, or no point is known.
+        ValueError: as `read_scene_points_view`, or if no point is known.
     """
-    points = read_unchanged(path)
-    if points.ndim != 3 or points.shape[2] != 3 or points.dtype.kind != "f":
-        raise ValueError(f"{str(path)!r}: expected a float X, Y, Z image, got {points.dtype} of shape {points.shape}")
-    if doubled:
-        points = points[: points.shape[0] // 2]
-    xyz = points[:, :, ::-1].reshape(-1, 3).astype(np.float64)
+    xyz = read_scene_points_view(path, view=view, doubled=doubled).reshape(-1, 3).astype(np.float64)
     known = np.isfinite(xyz).all(axis=1) & (xyz[:, 2] > 0)
     if not known.any():
         raise ValueError(f"{str(path)!r}: no known point (every pixel is NaN or zero)")
