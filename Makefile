@@ -3,6 +3,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+CORE_STAMP := $(VENV)/.installed-core
 
 .PHONY: setup demo demo-warp test lint format bench clean
 
@@ -11,17 +12,22 @@ $(PY):
 
 # torch first, pinned, so that the package's "torch>=2.1" is already satisfied and no other
 # (multi-GB CUDA) build is pulled; then the package with its extras, editable.
-$(STAMP): pyproject.toml | $(PY)
+# The demo needs only the package; the tests and the docs add the dev and docs extras.
+$(CORE_STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e .
+	touch $(CORE_STAMP)
+
+$(STAMP): $(CORE_STAMP)
 	$(PY) -m pip install --quiet -e ".[dev,docs]"
 	touch $(STAMP)
 
 setup: $(STAMP)
 
-demo: setup
+demo: $(CORE_STAMP)
 	$(PY) examples/mdass_scared.py
 
-demo-warp: setup
+demo-warp: $(CORE_STAMP)
 	$(PY) examples/warp_demo.py
 
 test: setup

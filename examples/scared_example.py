@@ -24,7 +24,7 @@ import torch
 
 from selfsup_depth import __version__
 from selfsup_depth.atomic import atomic_write_bytes, atomic_write_png
-from selfsup_depth.config import parse_size
+from selfsup_depth.config import parse_overrides, parse_size
 from selfsup_depth.data import create_dataset
 from selfsup_depth.data.synthetic import LumenConfig, write_scared
 from selfsup_depth.engine import TrainerConfig, train
@@ -75,6 +75,14 @@ def parse_args(recipe: str, default_steps: int, argv: list[str] | None = None) -
         help="how SCARED's camera-pose is read where poses are loaded (default: auto, from each "
         "keyframe folder's scene points; these examples evaluate depth only)",
     )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a setting of this script's recipe (repeatable; not of --baselines), e.g. --set da_normalise=mean",
+    )
     if recipe == "mdass":
         parser.add_argument("--preset", default="6", help="Table 2 ablation ID (6 = full M-DASS)")
         parser.add_argument("--baselines", action="store_true", help="also train Monodepth2 and AF-SfMLearner")
@@ -92,6 +100,10 @@ def parse_args(recipe: str, default_steps: int, argv: list[str] | None = None) -
             args.size = parse_size(args.size)
         except ValueError as error:
             parser.error(f"--{error}")
+    try:
+        args.overrides = parse_overrides(args.overrides)
+    except ValueError as error:
+        parser.error(str(error))
     return args
 
 
@@ -173,10 +185,6 @@ def main(recipe_name: str, default_steps: int, argv: list[str] | None = None) ->
             "networks start from random weights (encoder_weights=none, vgg_weights=none), not the published "
             "ImageNet initialisation: the demo needs no weight files"
         )
-        print(
-            "M-DASS uses the JDACS variant of Eq. 2 here (da_pseudo_label=unmasked): with the paper's warped "
-            "source depth the depth does not learn at this budget (see docs/benchmarks.md)"
-        )
     else:
         settings, root, max_steps = {}, args.data_root, None
         print(f"SCARED at {root} with the published settings (ImageNet-initialised encoders, read from torch's cache)")
@@ -188,12 +196,8 @@ def main(recipe_name: str, default_steps: int, argv: list[str] | None = None) ->
     for name, run_preset in runs:
         torch.manual_seed(args.seed)
         from_scratch = {"vgg_weights": "none"} if args.data_root is None and name == "mdass" else {}
-        if args.data_root is None and name == "mdass":
-            # The paper's Eq. 2 (the warped source depth, the recipe's default) collapsed the depth at this
-            # budget (held-out Abs-Rel 0.3080 -> 0.3071); JDACS' variant, the unmasked target's depth as the
-            # pseudo-label, learns (0.3080 -> 0.2235). The demo uses the variant and says so.
-            from_scratch["da_pseudo_label"] = "unmasked"
-        recipe = create_recipe(name, preset=run_preset, overrides={**settings, **from_scratch})
+        own = args.overrides if name == recipe_name else {}
+        recipe = create_recipe(name, preset=run_preset, overrides={**settings, **from_scratch, **own})
         cfg = recipe.config
         key = (cfg.height, cfg.width, tuple(cfg.scales))
         if key not in datasets:

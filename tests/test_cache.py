@@ -246,3 +246,33 @@ def test_parallel_build_equals_serial_build(scared, tmp_path):
     parallel = FrameCache(build_frame_cache(datasets, tmp_path / "parallel", workers=2))
     assert np.array_equal(serial.array(), parallel.array())
     assert serial.frames == parallel.frames
+
+
+def test_train_reads_uint8_frames_from_the_cache_and_refuses_a_stale_one(tmp_path, capsys, monkeypatch):
+    """``train --cache-dir``: the training split comes from the cache as uint8 frames; a stale cache stops it."""
+    root = write_scared(tmp_path / "synthetic", 3, 4, (64, 64))
+    out = tmp_path / "frames"
+    cache = ["cache", "--data", "scared", "--data-root", str(root), "--size", "64x64", "--out", str(out)]
+    assert main([*cache, "--no-progress"]) == 0
+    seen = []
+    original = FrameCache.lookup
+
+    def spy(self, *args, **kwargs):
+        seen.append(args)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(FrameCache, "lookup", spy)
+    train = ["train", "--recipe", "monodepth2", "--data", "scared", "--data-root", str(root)]
+    settings = ["--set", "height=64", "--set", "width=64", "--set", "encoder_weights=none", "--batch-size", "2", "--set", "trainer.num_workers=0"]
+    run_dir = tmp_path / "run"
+    argv = [*train, "--cache-dir", str(out), *settings, "--max-steps", "1", "--no-val", "--run-dir", str(run_dir)]
+    assert main([*argv, "--no-progress"]) == 0, capsys.readouterr().err
+    assert seen, "no frame was read from the cache"
+    config = {"height": 64, "width": 64, "scales": (0, 1, 2, 3)}
+    assert "color_uint8" in create_dataset("scared", root=root, split="train", config=config, output="auto")[0]
+    assert json.loads((run_dir / "config.json").read_text())["run"]["cache_dir"] == str(out)
+    frame = root / "dataset1/keyframe1/image_02/data/0000000002.png"
+    os.utime(frame, ns=(10**9, 10**9))
+    assert main([*argv[:-1], str(tmp_path / "run2"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "selfsup-depth train: error:" in err and "0000000002.png" in err, err

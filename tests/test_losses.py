@@ -220,6 +220,25 @@ def test_masked_depth_l1_with_an_empty_mask_is_zero_with_finite_gradients():
     assert loss == 0 and torch.isfinite(pred.grad).all()
 
 
+def test_masked_depth_l1_mean_normalised_matches_numpy_and_is_scale_free():
+    torch.manual_seed(0)
+    pred, pseudo_label = rand(2, 1, 6, 7) * 40 + 5, rand(2, 1, 6, 7) * 40 + 5
+    keep_mask = rand(2, 1, 6, 7) > 0.3
+    loss = masked_depth_l1(pred, pseudo_label, keep_mask, normalise="mean")
+    p, d, m = pred.double().numpy(), pseudo_label.double().numpy(), keep_mask.numpy()
+    per_pixel = [np.abs(p[b] - d[b])[m[b]] / d[b][m[b]].mean() for b in range(2)]
+    expected = np.concatenate(per_pixel).mean()  # each image divided by its mean pseudo-label, then one mean
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
+    assert masked_depth_l1(pred * 1000, pseudo_label * 1000, keep_mask, normalise="mean").item() == pytest.approx(
+        loss.item(), rel=1e-5
+    )
+    assert masked_depth_l1(pred * 1000, pseudo_label * 1000, keep_mask).item() == pytest.approx(
+        1000 * masked_depth_l1(pred, pseudo_label, keep_mask).item(), rel=1e-5
+    )
+    with pytest.raises(ValueError, match="normalise: expected one of"):
+        masked_depth_l1(pred, pseudo_label, keep_mask, normalise="median")
+
+
 def plane_source_depth(Z, T_src_from_tgt, K, height, width):
     """Depth, in the source camera, of the plane z = Z of the target camera (closed form)."""
     R, t = T_src_from_tgt[0, :3, :3].numpy(), T_src_from_tgt[0, :3, 3].numpy()

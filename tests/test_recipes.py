@@ -198,7 +198,8 @@ def test_bad_recipe_arguments(kwargs, match):
 
 
 def test_da_joint_forward_is_one_depth_pass_with_the_same_outputs_as_two():
-    """Joint (one batch of 2B) and separate DepthNet passes agree where batch norm uses running statistics."""
+    """Joint (one batch of 4B: target, masked target, both sources) and separate DepthNet passes agree
+    where batch norm uses running statistics."""
     overrides = {**TINY, "use_semantic": False}
     torch.manual_seed(0)
     joint = create_recipe("mdass", overrides={**overrides, "da_joint_forward": True})
@@ -213,10 +214,14 @@ def test_da_joint_forward_is_one_depth_pass_with_the_same_outputs_as_two():
         torch.manual_seed(3)  # the same mask placement
         with torch.no_grad():
             outputs[name] = recipe(batch, "main")
-    assert calls == [4, 2, 2]  # target and masked target together, then each source for Eq. 2's D'_s
+    assert calls == [8]  # target, masked target and the sources whose depths make Eq. 2's D'_s: one batch
     for key in ("disp", "masked_disp", "masked_depth"):
         for s in TINY["scales"]:
             torch.testing.assert_close(outputs["joint"][key][s], outputs["separate"][key][s], rtol=1e-5, atol=1e-6)
+    for f in (-1, 1):
+        for s in TINY["scales"]:
+            joint_depth, separate_depth = outputs["joint"]["source_depth"][f][s], outputs["separate"]["source_depth"][f][s]
+            torch.testing.assert_close(joint_depth, separate_depth, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(outputs["joint"]["keep_mask"], outputs["separate"]["keep_mask"])
     assert outputs["joint"]["keep_mask"].min() == 0  # a rectangle was masked
 
@@ -396,6 +401,7 @@ def test_mdass_config_keeps_its_fields_in_order():
         "mask_fill",
         "da_weight",
         "da_pseudo_label",
+        "da_normalise",
         "da_joint_forward",
     ]
     assert names(SemanticConsistencyConfig) == [

@@ -255,6 +255,12 @@ def add_train_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     parser.add_argument("--data", help=data_help("train"))
     parser.add_argument("--data-root", help="dataset folder (refused for synthetic data, which reads none)")
     parser.add_argument(
+        "--cache-dir",
+        metavar="C",
+        help="read the training frames from this frame cache (selfsup-depth cache, same --data, "
+        "--data-root and size); a stale cache is refused",
+    )
+    parser.add_argument(
         "--intrinsics",
         metavar="K.txt|FX,FY,CX,CY",
         help="--data frames: pixel K of the original frames: a file (a 3x3 K, or fx fy cx cy) or "
@@ -369,7 +375,11 @@ def run_train(
                 "data_root": args.data_root,
                 "val_split": None if args.no_val else (args.val_split or "val"),
                 "library_version": __version__,
-                **{k: getattr(args, k, None) for k in ("intrinsics", "mask") if getattr(args, k, None) is not None},
+                **{
+                    k: getattr(args, k, None)
+                    for k in ("intrinsics", "mask", "cache_dir")
+                    if getattr(args, k, None) is not None
+                },
             }
         )
         recipe_class = lookup_recipe(recipes, run["recipe"])
@@ -413,8 +423,13 @@ def run_train(
             raise ValueError(f"--{', --'.join(frames_options)}: only --data frames reads them, not {run['data']!r}")
         if frames_options:
             data_options = {"options": {**data_options.get("options", {}), **frames_options}}
+        train_options = dict(data_options)
+        if create_dataset is None:  # uint8 samples: the engine builds the pyramids on its device
+            train_options["output"] = "auto"
+        if run.get("cache_dir") is not None:
+            train_options["cache_dir"] = run["cache_dir"]
         train_data = build_dataset(
-            run["data"], root=run["data_root"], split="train", config=recipe_config, **data_options
+            run["data"], root=run["data_root"], split="train", config=recipe_config, **train_options
         )
         val_data = None
         if run["val_split"] is not None:

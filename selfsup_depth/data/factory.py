@@ -143,9 +143,11 @@ def create_dataset(
         split: ``"train"``, ``"val"`` or ``"test"``.
         config: a recipe config (its ``height``, ``width`` and ``scales``), or None for 256x320.
             Synthetic data also reads ``synthetic_sequences`` and ``synthetic_frames`` when present.
-        output: ``"pyramid"`` (float pyramids, usable as they are) or ``"uint8"`` (uint8 frames for
+        output: ``"pyramid"`` (float pyramids, usable as they are), ``"uint8"`` (uint8 frames for
             the training engine, which builds the pyramids on its device: a quarter of the bytes
-            per level to decode, collate and move).
+            per level to decode, collate and move), or ``"auto"`` (``"uint8"`` where the dataset can
+            give it, the frame datasets and the synthetic lumen; pyramids from any other builder:
+            what ``selfsup-depth train`` asks for).
         augment: the published augmentation (:class:`~selfsup_depth.data.augmentation.AugmentConfig`,
             a mapping of its fields such as ``{"horizontal_flip": False}``, or a bool). None: on for
             ``"train"``, off for ``"val"`` and ``"test"``, where it can never be turned on.
@@ -162,8 +164,8 @@ def create_dataset(
     spec = get_dataset_spec(name, kind="train", what="data")
     if split not in TRAIN_SPLITS:
         raise ValueError(f"split: expected one of {TRAIN_SPLITS}, got {split!r}")
-    if output not in OUTPUTS:
-        raise ValueError(f"output: expected one of {OUTPUTS}, got {output!r}")
+    if output not in (*OUTPUTS, "auto"):
+        raise ValueError(f"output: expected one of {(*OUTPUTS, 'auto')}, got {output!r}")
     augmentation = augment_config(augment, default=split == "train")
     if augmentation is not None and split != "train":
         raise ValueError(f"augment: the training augmentation is for the 'train' split only, not {split!r}")
@@ -180,8 +182,8 @@ def create_dataset(
             "render, read with --data scared)"
         )
     if isinstance(dataset, (FrameSequenceDataset, SyntheticTrainingDataset)):
-        dataset.configure(output=output, augment=augmentation)
-    elif output != "pyramid" or augment not in (None, False):
+        dataset.configure(output="uint8" if output == "auto" else output, augment=augmentation)
+    elif output not in ("pyramid", "auto") or augment not in (None, False):
         raise ValueError(
             f"output, augment: the {name!r} builder returned a {type(dataset).__name__}, which has no "
             "sample options; use output='pyramid', augment=False"

@@ -11,12 +11,22 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from selfsup_depth._checks import check_finite, check_floating, check_matching_size, check_same_device, check_shape
+from selfsup_depth._checks import (
+    check_choice,
+    check_finite,
+    check_floating,
+    check_matching_size,
+    check_same_device,
+    check_shape,
+)
 from selfsup_depth.geometry import backproject, geometry_dtype, invert_transform
 from selfsup_depth.losses._common import check_like, check_map, check_mask, check_positive, masked_mean
 from selfsup_depth.warp import warp_frame
 
-__all__ = ["MaskedDepthL1", "masked_depth_l1", "source_depth_to_target"]
+__all__ = ["NORMALISATIONS", "MaskedDepthL1", "masked_depth_l1", "source_depth_to_target"]
+
+NORMALISATIONS = ("none", "mean")
+"""`masked_depth_l1`'s ``normalise`` choices: the L1 in the depth unit, or divided by each image's mean pseudo-label."""
 
 
 def source_depth_to_target(
@@ -98,6 +108,7 @@ def masked_depth_l1(
     T_src_from_tgt: torch.Tensor | None = None,
     K_tgt: torch.Tensor | None = None,
     K_src: torch.Tensor | None = None,
+    normalise: str = "none",
     eps: float = 1e-7,
 ) -> torch.Tensor:
     r"""M-DASS's masked pseudo-label depth L1 (Eq. 2), mean over the kept (non-occluded) pixels.
@@ -116,6 +127,11 @@ def masked_depth_l1(
     The paper writes a plain sum; the mean over the mask keeps the weight independent of the image
     size and of the mask's area (the sum is the mean times \(\sum M_t\)).
 
+    With ``normalise="mean"`` each image's differences are divided by the mean of its pseudo-label
+    over the counted pixels, \(\bar D'_b = \langle D'_b \rangle_{M_b}\) (no gradient):
+    \(|D_t(p) - D'(p)| / \bar D'_b\), a scale-free L1. Self-supervised depth has no fixed scale, and
+    in absolute units the term grows with whatever scale the network settles on.
+
     Args:
         depth_pred: depth predicted from the masked target `(B, 1, H, W)`, in the dataset's unit.
         pseudo_label: depth predicted from the unmasked target `(B, 1, H, W)`, same unit; detached here.
@@ -125,16 +141,18 @@ def masked_depth_l1(
         T_src_from_tgt: `(B, 4, 4)` pose, required with `source_depth`.
         K_tgt: target pixel intrinsics `(B, 3, 3)` or `(3, 3)`, required with `source_depth`.
         K_src: source pixel intrinsics; `None` means `K_tgt`.
+        normalise: ``"none"`` (the L1 in the depth unit) or ``"mean"`` (each image's L1 divided by
+            the mean of its pseudo-label over the counted pixels: unitless).
         eps: floor of the mask sum.
 
     Returns:
-        Scalar tensor in the depth unit (0 for an all-zero mask).
+        Scalar tensor in the depth unit, or unitless with ``normalise="mean"`` (0 for an all-zero mask).
 
     Raises:
         TypeError: non-floating depths or a complex mask.
         ValueError: shapes that differ (naming the argument that disagrees with the others), an
             integer mask holding values other than 0 and 1, a missing pose or intrinsics for the
-            \(D'_s\) variant, or a pose given without `source_depth`.
+            \(D'_s\) variant, a pose given without `source_depth`, or an unknown `normalise`.
 
     Examples:
         >>> pseudo_label = torch.full((1, 1, 4, 4), 5.0)
@@ -155,6 +173,7 @@ def masked_depth_l1(
     check_like(pseudo_label, "pseudo_label", depth_pred, "depth_pred")
     mask = check_mask(keep_mask, "keep_mask", depth_pred, "depth_pred")
     check_positive(eps, "eps")
+    check_choice(normalise, NORMALISATIONS, "normalise")
     if source_depth is None:
         for name, value in (("T_src_from_tgt", T_src_from_tgt), ("K_tgt", K_tgt), ("K_src", K_src)):
             if value is not None:
@@ -167,13 +186,20 @@ def masked_depth_l1(
         with torch.no_grad():
             target, valid = source_depth_to_target(source_depth, pseudo_label, T_src_from_tgt, K_tgt, K_src)
         target, mask = target.to(depth_pred.dtype), mask * valid.to(mask.dtype)
-    return masked_mean((depth_pred - target).abs(), mask, eps=eps)
+    error = (depth_pred - target).abs()
+    if normalise == "mean":
+        weights = mask.to(target.dtype).expand_as(target)
+        counted = weights.sum(dim=(1, 2, 3), keepdim=True)
+        scale = (torch.where(weights > 0, target, 0.0) * weights).sum(dim=(1, 2, 3), keepdim=True)
+        error = error / (scale / counted.clamp_min(eps)).clamp_min(eps)
+    return masked_mean(error, mask, eps=eps)
 
 
 class MaskedDepthL1(nn.Module):
     """Module form of :func:`masked_depth_l1` (Eq. 2), storing `eps`.
 
     Args:
+        normalise: ``"none"`` or ``"mean"`` (see :func:`masked_depth_l1`).
         eps: floor of the mask sum.
 
     Examples:
@@ -183,9 +209,11 @@ class MaskedDepthL1(nn.Module):
         tensor(1.)
     """
 
-    def __init__(self, eps: float = 1e-7) -> None:
+    def __init__(self, normalise: str = "none", eps: float = 1e-7) -> None:
         super().__init__()
         check_positive(eps, "eps")
+        check_choice(normalise, NORMALISATIONS, "normalise")
+        self.normalise = normalise
         self.eps = eps
 
     def forward(
@@ -208,8 +236,9 @@ class MaskedDepthL1(nn.Module):
             T_src_from_tgt=T_src_from_tgt,
             K_tgt=K_tgt,
             K_src=K_src,
+            normalise=self.normalise,
             eps=self.eps,
         )
 
     def extra_repr(self) -> str:
-        return f"eps={self.eps}"
+        return f"normalise={self.normalise!r}, eps={self.eps}"

@@ -40,7 +40,8 @@ from torch import nn
 
 from selfsup_depth._checks import check_choice
 from selfsup_depth.augment import OcclusionMask
-from selfsup_depth.losses import masked_depth_l1, semantic_consistency
+from selfsup_depth.losses import semantic_consistency
+from selfsup_depth.losses.depth import NORMALISATIONS, masked_depth_l1
 from selfsup_depth.networks import VGGFeatures, load_pretrained
 from selfsup_depth.recipes.base import initial_weights_skipped
 from selfsup_depth.recipes.depth_pose import mean_over
@@ -68,8 +69,16 @@ class MaskAugmentationConfig:
             target view with the predicted pose (\(D'_s\)), over \(M_t\) and the pixels that
             source sees, averaged over the sources; ``"unmasked"`` (JDACS' choice): the unmasked
             target's prediction at the same scale. Both are detached.
-        da_joint_forward: run the unmasked and the masked target through DepthNet as one batch, so that
-            batch normalisation normalises both with the same statistics (otherwise two passes).
+        da_normalise: ``"mean"``: each image's Eq. 2 L1 is divided by the mean of its pseudo-label
+            (scale-free; the paper gives neither the unit nor the weight of Eq. 2, and in absolute
+            units the term grows with the depth scale that self-supervision leaves free); ``"none"``:
+            the L1 in the depth unit, as the equation is printed (see `losses.masked_depth_l1`).
+        da_joint_forward: run the unmasked and the masked target (and, for ``"warped_source"``, the
+            source frames whose depths make \(D'_s\)) through DepthNet as one batch, so that batch
+            normalisation normalises the prediction and its pseudo-label with the same statistics
+            (otherwise separate passes, each normalised by its own batch: then a flat, saturated
+            disparity is the cheapest way to make them agree, and on the synthetic demo the depth
+            collapsed to it).
     """
 
     use_mask_augmentation: bool = True
@@ -78,6 +87,7 @@ class MaskAugmentationConfig:
     mask_fill: str = "constant"
     da_weight: float = 0.01
     da_pseudo_label: str = "warped_source"
+    da_normalise: str = "none"
     da_joint_forward: bool = True
 
 
@@ -237,14 +247,20 @@ class MaskAugmentation(AddOn):
     def check_config(cls, config: Any) -> None:
         super().check_config(config)
         check_choice(config.da_pseudo_label, tuple(cls.PSEUDO_LABELS), "da_pseudo_label")
+        check_choice(config.da_normalise, NORMALISATIONS, "da_normalise")
 
     def joint_depth_images(
         self, recipe: DepthPoseRecipe, batch: dict[str, Any], outputs: dict[str, Any]
     ) -> torch.Tensor | None:
-        """Mask the augmented target (``outputs["masked_target"]``, ``["keep_mask"]``); joint: return it."""
+        """Mask the augmented target (``outputs["masked_target"]``, ``["keep_mask"]``); joint: return it,
+        followed by the source frames for the modes that predict source depths (`SOURCE_DEPTH_MODES`)."""
         masked, keep = self.occlude(batch["color_aug"][0][0], generator=_seeded_generator())
         outputs["masked_target"], outputs["keep_mask"] = masked, keep
-        return masked if self.config.da_joint_forward else None
+        if not self.config.da_joint_forward:
+            return None
+        if self.config.da_pseudo_label in self.SOURCE_DEPTH_MODES:
+            return torch.cat([masked, *(batch["color_aug"][f][0] for f in recipe.source_ids())])
+        return masked
 
     def forward(
         self,
@@ -254,20 +270,32 @@ class MaskAugmentation(AddOn):
         joint_disparities: dict[int, torch.Tensor] | None,
     ) -> dict[str, Any]:
         masked = outputs["masked_target"]
-        disps = recipe.predict_disparities(masked) if joint_disparities is None else joint_disparities
-        out: dict[str, Any] = {
-            "masked_disp": disps,
-            "masked_depth": recipe.full_resolution_depths(disps, tuple(masked.shape[-2:])),
-        }
-        if self.config.da_pseudo_label in self.SOURCE_DEPTH_MODES:
-            out["source_depth"] = self.source_depths(recipe, batch)
+        size, n = tuple(masked.shape[-2:]), len(masked)
+        with_sources = self.config.da_pseudo_label in self.SOURCE_DEPTH_MODES
+        if joint_disparities is None:
+            disps = recipe.predict_disparities(masked)
+            source_depth = self.source_depths(recipe, batch) if with_sources else None
+        else:  # joint: the masked target, then (with sources) each source, in `joint_depth_images`' order
+            disps = {s: d[:n] for s, d in joint_disparities.items()}
+            source_depth = None
+            if with_sources:
+                source_depth = {
+                    f: recipe.full_resolution_depths(
+                        {s: d[n * (i + 1) : n * (i + 2)].detach() for s, d in joint_disparities.items()}, size
+                    )
+                    for i, f in enumerate(recipe.source_ids())
+                }
+        out: dict[str, Any] = {"masked_disp": disps, "masked_depth": recipe.full_resolution_depths(disps, size)}
+        if source_depth is not None:
+            out["source_depth"] = source_depth
         return out
 
     @torch.no_grad()
     def source_depths(self, recipe: DepthPoseRecipe, batch: dict[str, Any]) -> dict[int, dict[int, torch.Tensor]]:
         """DepthNet's full-resolution depth `{f: {s: (B, 1, H, W)}}` in mm of every source (augmented) frame.
 
-        Predicted without gradient, with the networks in the phase's mode, one pass per source.
+        Predicted without gradient, with the networks in the phase's mode, one pass per source (used
+        with ``da_joint_forward=False``; joint, the sources are in the target's DepthNet batch).
         """
         return {f: recipe.predict_depths(batch["color_aug"][f][0]) for f in recipe.source_ids()}
 
@@ -290,6 +318,7 @@ class MaskAugmentation(AddOn):
                 source_depth=outputs["source_depth"][f][scale],
                 T_src_from_tgt=outputs["T_src_from_tgt"][f].detach(),
                 K_tgt=batch["K"][0],
+                normalise=self.config.da_normalise,
             )
 
         return mean_over(recipe.source_ids(), per_source)
@@ -299,7 +328,8 @@ class MaskAugmentation(AddOn):
     ) -> torch.Tensor:
         """Eq. 2 at `scale` against the unmasked target's depth at the same scale, detached (JDACS' pseudo-label)."""
         pseudo_label = outputs["depth"][scale].detach()
-        return masked_depth_l1(outputs["masked_depth"][scale], pseudo_label, self._keep_mask(recipe, batch, outputs))
+        keep = self._keep_mask(recipe, batch, outputs)
+        return masked_depth_l1(outputs["masked_depth"][scale], pseudo_label, keep, normalise=self.config.da_normalise)
 
     def loss_terms(
         self, recipe: DepthPoseRecipe, batch: dict[str, Any], outputs: dict[str, Any]
