@@ -95,7 +95,7 @@ TRAINING = {"batch_size": 4, "learning_rate": 2e-4, "pose_output_scale": 0.01}
 LIGHT = ("brightness", "darkness", "contrast", "low_light_flicker")
 """The corruptions of the light, averaged as ``light`` (the SS claim: robustness to changing light)."""
 
-DEFAULT_STEPS = 55
+DEFAULT_STEPS = 120
 DEFAULT_SEVERITIES = (1, 3, 5)
 DEFAULT_SIZE = (64, 96)
 
