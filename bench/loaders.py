@@ -17,7 +17,10 @@ Also printed: a plain one-process loop over the memory map, and `prepare_batch` 
 jitter of a batch) on this machine's CPU, which a GPU does in a small fraction of that time.
 
 Samples per second are the median of `--repeats` timed rounds after one warm-up round; a round is
-as many epochs as make about `--round-seconds` seconds. Decoding dominates the uncached contenders,
+as many epochs as make about `--round-seconds` seconds. The fixture's epoch is only 3 batches, so
+the cached loader and the floor cycle through it for `--fast-epoch` batches (default 40) per epoch:
+otherwise each round would mostly time the start of an epoch (workers handed new indices, the first
+batch's latency), which a training epoch of thousands of samples pays once. Decoding dominates the uncached contenders,
 so their numbers scale with free cores: say what else ran on the machine.
 
     python bench/loaders.py                      # 1280x1024 PNG, 38 frames
@@ -102,6 +105,12 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=12)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--round-seconds", type=float, default=2.0)
+    parser.add_argument(
+        "--fast-epoch",
+        type=int,
+        default=40,
+        help="batches per epoch of the cached loader and the floor (cycling through the fixture)",
+    )
     args = parser.parse_args()
     stored_h, stored_w = (int(v) for v in args.stored.split("x"))
     height, width = (int(v) for v in args.size.split("x"))
@@ -134,7 +143,14 @@ def main() -> None:
             "floor: memmap rows only": MemmapFloor(cache, rows),
         }
         n = len(today)
-        loaders = {name: DataLoader(dataset, **loader_args) for name, dataset in contenders.items()}
+        # An epoch of the fixture is 3 batches; the fast contenders cycle through it for
+        # --fast-epoch batches, so that a round measures batches, not the start of an epoch.
+        fast = ("cached loader: frame cache, uint8 frames", "floor: memmap rows only")
+        cycled = [i % n for i in range(args.fast_epoch * args.batch)]
+        loaders = {
+            name: DataLoader(dataset, sampler=cycled if name in fast else None, **loader_args)
+            for name, dataset in contenders.items()
+        }
         runs = {name: (lambda loader=loader: [None for _ in loader]) for name, loader in loaders.items()}
 
         def memmap_loop() -> None:
@@ -146,9 +162,8 @@ def main() -> None:
         batch = default_collate([cached[i % n] for i in range(args.batch)])
         runs["loop"] = memmap_loop
         runs["prepare"] = lambda: prepare_batch(batch, "cpu", augment=True)
-        results = samples_per_second(
-            runs, {**dict.fromkeys(runs, n), "prepare": args.batch}, args.repeats, args.round_seconds
-        )
+        samples = {**dict.fromkeys(runs, n), **dict.fromkeys(fast, len(cycled)), "prepare": args.batch}
+        results = samples_per_second(runs, samples, args.repeats, args.round_seconds)
         loop, prepare = results.pop("loop"), results.pop("prepare")
         del loaders, runs
     print(

@@ -175,8 +175,9 @@ def draw_augmentation(config: AugmentConfig | None, index: int) -> dict[str, tor
     if config.horizontal_flip:
         draws["flip"] = torch.tensor(bool(uniform[0] < config.flip_p))
     if config.color_jitter:
-        low = np.array([config.brightness[0], config.contrast[0], config.saturation[0], config.hue[0]])
-        high = np.array([config.brightness[1], config.contrast[1], config.saturation[1], config.hue[1]])
-        jitter = np.concatenate([[float(uniform[1] < config.jitter_p)], low + (high - low) * uniform[2:]])
+        jitter = uniform[1:].copy()  # (apply, brightness, contrast, saturation, hue), filled in place
+        jitter[0] = float(jitter[0] < config.jitter_p)
+        for i, (low, high) in enumerate((config.brightness, config.contrast, config.saturation, config.hue), 1):
+            jitter[i] = low + (high - low) * jitter[i]
         draws["jitter"] = torch.from_numpy(jitter)
     return draws

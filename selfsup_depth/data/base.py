@@ -22,11 +22,14 @@ frames come in one of two forms (``output``):
   from them on the training device, bit for bit the pyramid above::
 
     sample["color_uint8"][frame_id]       (3, H, W) uint8 RGB
+    sample["K"]                           (S, 3, 3) float32: every scale's K in one tensor (one
+                                          tensor, not S, for the workers to pass on); `prepare_batch`
+                                          turns it into the dict ``K[scale]`` of the pyramid form
 
 and the rest is the same in both::
 
     sample["augment"]                     the augmentation draws, when `augment` is on
-    sample["K"][scale]                    (3, 3) float32 pixel intrinsics of that scale
+    sample["K"][scale]                    (3, 3) float32 pixel intrinsics of that scale (pyramids)
     sample["K_norm"]                      (3, 3) float32 intrinsics normalised by the image size
     sample["depth_gt"]                    (1, Hg, Wg) float32 depth in the dataset's unit, 0 = invalid
     sample["depth_mask"]                  (1, Hg, Wg) bool, where the format has validity masks
@@ -433,15 +436,16 @@ class FrameSequenceDataset(Dataset):
         K_norm64[1] /= y1 - y0
         K_norm_np = K_norm64.astype(np.float32)
         K_norm = torch.from_numpy(K_norm_np)
-        K_scaled = {}
+        K_stack = np.repeat(K_norm_np[None], self.num_scales, axis=0)
         for s in range(self.num_scales):
-            K_s = K_norm_np.copy()
-            K_s[0] *= self.width // 2**s
-            K_s[1] *= self.height // 2**s
-            K_scaled[s] = torch.from_numpy(K_s)
+            K_stack[s, 0] *= self.width // 2**s
+            K_stack[s, 1] *= self.height // 2**s
+        K_all = torch.from_numpy(K_stack)
+        K_scaled: Any = K_all  # uint8 samples: (S, 3, 3), unstacked on the device by prepare_batch
         if self.output == "pyramid":
             frames = {f: self._pyramid(frames_u8[f]) for f in self.frame_ids}
             images: Sample = {"color": frames, "color_aug": frames}
+            K_scaled = dict(enumerate(K_all))
         else:
             images = {"color_uint8": {f: torch.from_numpy(frames_u8[f]) for f in self.frame_ids}}
         sample: Sample = {

@@ -108,7 +108,9 @@ class SyntheticTrainingDataset(torch.utils.data.Dataset):
         else:
             images = {"color_uint8": {f: (raw[key].clamp(0, 1) * 255).round().to(torch.uint8) for f, key in keys}}
         K_norm = pixel_to_normalized_intrinsics(raw["K"].float(), height, width)
-        K = {s: intrinsics_for_scale(K_norm, height, width, s) for s in range(self.num_scales)}
+        K_levels = [intrinsics_for_scale(K_norm, height, width, s) for s in range(self.num_scales)]
+        # pyramids: K[scale]; uint8 samples: one (S, 3, 3) tensor, unstacked by prepare_batch
+        K: Any = dict(enumerate(K_levels)) if self.output == "pyramid" else torch.stack(K_levels)
         draws = draw_augmentation(self.augment, index)
         return {
             **images,

@@ -1,6 +1,7 @@
 r"""Batch preparation on the training device: image pyramids and the published augmentation.
 
-The loaders send uint8 frames (``color_uint8[frame_id]``, `(B, 3, H, W)`) and per-sample
+The loaders send uint8 frames (``color_uint8[frame_id]``, `(B, 3, H, W)`), every scale's K in one
+tensor (``K``, `(B, S, 3, 3)`, turned into the dict ``K[scale]`` of `(B, 3, 3)`) and per-sample
 augmentation draws (``augment``, see :mod:`selfsup_depth.data.augmentation`); :func:`prepare_batch`
 moves them to the device and builds what the recipes read (`selfsup_depth.recipes.base`), batched:
 
@@ -157,7 +158,8 @@ def prepare_batch(
         batch: a collated batch of sample dicts (uint8 ``color_uint8`` or float ``color``).
         device: the training device.
         num_scales: pyramid levels to build from ``color_uint8``; None takes one per ``K`` scale
-            of the batch (what the loader was built for).
+            of the batch (what the loader was built for: ``K`` is `(B, S, 3, 3)` with uint8 frames,
+            or a dict of scales).
         augment: apply the ``augment`` draws (training); False drops them (validation, test).
         non_blocking: passed to the copy (pinned memory to CUDA).
 
@@ -171,10 +173,10 @@ def prepare_batch(
 
     Examples:
         >>> batch = {"color_uint8": {0: torch.zeros(2, 3, 8, 8, dtype=torch.uint8)},
-        ...          "K": {0: torch.eye(3).expand(2, 3, 3), 1: torch.eye(3).expand(2, 3, 3)}}
+        ...          "K": torch.eye(3).expand(2, 2, 3, 3)}  # two scales
         >>> ready = prepare_batch(batch, "cpu")
-        >>> ready["color"][0][1].shape, ready["color_aug"] is ready["color"]
-        (torch.Size([2, 3, 4, 4]), True)
+        >>> ready["color"][0][1].shape, ready["color_aug"] is ready["color"], sorted(ready["K"])
+        (torch.Size([2, 3, 4, 4]), True, [0, 1])
     """
     batch = move_to_device(batch, torch.device(device), non_blocking)
     if not isinstance(batch, Mapping):
@@ -185,6 +187,9 @@ def prepare_batch(
     if frames is not None:
         if "color" in batch:
             raise ValueError("batch: expected either 'color_uint8' (uint8 frames) or 'color' (pyramids), got both")
+        stacked = batch.get("K")
+        if isinstance(stacked, torch.Tensor) and stacked.dim() == 4:  # (B, S, 3, 3): one tensor from the workers
+            batch["K"] = {s: stacked[:, s] for s in range(stacked.shape[1])}
         if num_scales is None:
             num_scales = len(batch["K"]) if isinstance(batch.get("K"), Mapping) else 1
         batch["color"] = {f: image_pyramid(x, num_scales) for f, x in frames.items()}
