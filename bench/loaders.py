@@ -20,7 +20,9 @@ Samples per second are the median of `--repeats` timed rounds after one warm-up 
 as many epochs as make about `--round-seconds` seconds. The fixture's epoch is only 3 batches, so
 the cached loader and the floor cycle through it for `--fast-epoch` batches (default 40) per epoch:
 otherwise each round would mostly time the start of an epoch (workers handed new indices, the first
-batch's latency), which a training epoch of thousands of samples pays once. Decoding dominates the uncached contenders,
+batch's latency), which a training epoch of thousands of samples pays once. The decoding contenders
+cycle for a whole number of batches per worker (4 with 2 workers), so that no worker waits idle
+at an epoch's end. Decoding dominates the uncached contenders,
 so their numbers scale with free cores: say what else ran on the machine.
 
     python bench/loaders.py                      # 1280x1024 PNG, 38 frames
@@ -30,6 +32,7 @@ so their numbers scale with free cores: say what else ran on the machine.
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import sys
 import tempfile
@@ -145,10 +148,14 @@ def main() -> None:
         n = len(today)
         # An epoch of the fixture is 3 batches; the fast contenders cycle through it for
         # --fast-epoch batches, so that a round measures batches, not the start of an epoch.
+        # The decoding contenders cycle for a whole number of batches per worker (4 batches with 2
+        # workers), so that no worker idles at the end of an epoch while the other decodes.
         fast = ("cached loader: frame cache, uint8 frames", "floor: memmap rows only")
         cycled = [i % n for i in range(args.fast_epoch * args.batch)]
+        slow_batches = max(1, args.workers) * math.ceil(n / args.batch / max(1, args.workers))
+        slow = [i % n for i in range(slow_batches * args.batch)]
         loaders = {
-            name: DataLoader(dataset, sampler=cycled if name in fast else None, **loader_args)
+            name: DataLoader(dataset, sampler=cycled if name in fast else slow, **loader_args)
             for name, dataset in contenders.items()
         }
         runs = {name: (lambda loader=loader: [None for _ in loader]) for name, loader in loaders.items()}
@@ -162,7 +169,12 @@ def main() -> None:
         batch = default_collate([cached[i % n] for i in range(args.batch)])
         runs["loop"] = memmap_loop
         runs["prepare"] = lambda: prepare_batch(batch, "cpu", augment=True)
-        samples = {**dict.fromkeys(runs, n), **dict.fromkeys(fast, len(cycled)), "prepare": args.batch}
+        samples = {
+            **dict.fromkeys(runs, len(slow)),
+            **dict.fromkeys(fast, len(cycled)),
+            "loop": n,
+            "prepare": args.batch,
+        }
         results = samples_per_second(runs, samples, args.repeats, args.round_seconds)
         loop, prepare = results.pop("loop"), results.pop("prepare")
         del loaders, runs

@@ -24,13 +24,13 @@ import torch
 
 from selfsup_depth import __version__
 from selfsup_depth.atomic import atomic_write_bytes, atomic_write_png
-from selfsup_depth.config import parse_overrides, parse_size
+from selfsup_depth.config import coerce_value, config_fields, parse_overrides, parse_size
 from selfsup_depth.data import create_dataset
 from selfsup_depth.data.synthetic import LumenConfig, write_scared
 from selfsup_depth.engine import TrainerConfig, train
 from selfsup_depth.evaluation import evaluate_depth, resize_depth
 from selfsup_depth.metrics import DEPTH_METRIC_NAMES
-from selfsup_depth.recipes import create_recipe
+from selfsup_depth.recipes import RECIPES, create_recipe
 
 # The synthetic default: small enough that M-DASS trains in a few minutes on 2 CPU cores. Each
 # recipe keeps its published losses and weights; the demo changes the optimisation budget (lr 2e-4,
@@ -100,8 +100,13 @@ def parse_args(recipe: str, default_steps: int, argv: list[str] | None = None) -
             args.size = parse_size(args.size)
         except ValueError as error:
             parser.error(f"--{error}")
+    fields = config_fields(RECIPES[recipe].config_class)
     try:
-        args.overrides = parse_overrides(args.overrides)
+        overrides = parse_overrides(args.overrides)
+        for key in overrides:
+            if key not in fields:
+                raise ValueError(f"--set {key}: not a setting of {recipe} (see docs/recipes/fidelity.md)")
+        args.overrides = {key: coerce_value(value, fields[key], f"--set {key}") for key, value in overrides.items()}
     except ValueError as error:
         parser.error(str(error))
     return args

@@ -69,6 +69,21 @@ def test_scared_example_refuses_bad_flags(tmp_path):
     assert result.returncode == 2 and "--steps: expected an integer >= 1, got 0" in result.stderr
     result = _run("mdass_scared.py", "--size", "64by64", cwd=tmp_path)
     assert result.returncode == 2 and "--size: expected HEIGHTxWIDTH" in result.stderr
+    result = _run("mdass_scared.py", "--set", "da_wieght=0.05", cwd=tmp_path)
+    assert result.returncode == 2 and "--set da_wieght: not a setting of mdass" in result.stderr
+    result = _run("mdass_scared.py", "--set", "da_weight=heavy", cwd=tmp_path)
+    assert result.returncode == 2 and "--set da_weight" in result.stderr, result.stderr
+    assert not list(tmp_path.iterdir())  # refused before anything is rendered or written
+
+
+def test_scared_example_set_gives_typed_settings():
+    sys.path.insert(0, str(EXAMPLES))
+    try:
+        from scared_example import parse_args
+    finally:
+        sys.path.remove(str(EXAMPLES))
+    args = parse_args("mdass", 150, ["--set", "da_joint_forward=false", "--set", "da_weight=0.05"])
+    assert args.overrides == {"da_joint_forward": False, "da_weight": 0.05}
 
 
 def test_plug_into_your_model_trains_a_foreign_network(tmp_path):

@@ -88,11 +88,9 @@ def _run_section_conflicts(args: argparse.Namespace, run: Mapping[str, Any]) -> 
         ("--preset", args.preset, run.get("preset")),
         ("--data", args.data, run.get("data")),
         ("--data-root", args.data_root, run.get("data_root")),
-        ("--cache-dir", getattr(args, "cache_dir", None), run.get("cache_dir")),
     )
     for flag, new, old in given:
-        is_path = flag in ("--data-root", "--cache-dir")
-        same = new == old or (is_path and old is not None and Path(new) == Path(old))
+        same = new == old or (flag == "--data-root" and old is not None and Path(new) == Path(old))
         if new is not None and not same:
             conflicts.append(f"{flag} {new} given, the run has {old}")
     if args.no_val or args.val_split is not None:

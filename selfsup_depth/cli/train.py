@@ -258,7 +258,7 @@ def add_train_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
         "--cache-dir",
         metavar="C",
         help="read the training frames from this frame cache (selfsup-depth cache, same --data, "
-        "--data-root and size); a stale cache is refused",
+        "--data-root and size); a stale cache is refused; a resume may name another copy of it",
     )
     parser.add_argument(
         "--intrinsics",
@@ -375,11 +375,8 @@ def run_train(
                 "data_root": args.data_root,
                 "val_split": None if args.no_val else (args.val_split or "val"),
                 "library_version": __version__,
-                **{
-                    k: getattr(args, k, None)
-                    for k in ("intrinsics", "mask", "cache_dir")
-                    if getattr(args, k, None) is not None
-                },
+                **{k: getattr(args, k, None) for k in ("intrinsics", "mask") if getattr(args, k, None) is not None},
+                **({"cache_dir": str(Path(args.cache_dir).resolve())} if getattr(args, "cache_dir", None) else {}),
             }
         )
         recipe_class = lookup_recipe(recipes, run["recipe"])
@@ -426,8 +423,10 @@ def run_train(
         train_options = dict(data_options)
         if create_dataset is None:  # uint8 samples: the engine builds the pyramids on its device
             train_options["output"] = "auto"
-        if run.get("cache_dir") is not None:
-            train_options["cache_dir"] = run["cache_dir"]
+        # a resume may name another copy of the cache (it cannot change the samples: a stale one is refused)
+        cache_dir = getattr(args, "cache_dir", None) or run.get("cache_dir")
+        if cache_dir is not None:
+            train_options["cache_dir"] = cache_dir
         train_data = build_dataset(
             run["data"], root=run["data_root"], split="train", config=recipe_config, **train_options
         )

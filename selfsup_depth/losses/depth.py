@@ -199,8 +199,8 @@ class MaskedDepthL1(nn.Module):
     """Module form of :func:`masked_depth_l1` (Eq. 2), storing `eps`.
 
     Args:
-        normalise: ``"none"`` or ``"mean"`` (see :func:`masked_depth_l1`).
         eps: floor of the mask sum.
+        normalise: ``"none"`` or ``"mean"`` (see :func:`masked_depth_l1`), keyword only.
 
     Examples:
         >>> loss = MaskedDepthL1()
@@ -209,7 +209,7 @@ class MaskedDepthL1(nn.Module):
         tensor(1.)
     """
 
-    def __init__(self, normalise: str = "none", eps: float = 1e-7) -> None:
+    def __init__(self, eps: float = 1e-7, *, normalise: str = "none") -> None:
         super().__init__()
         check_positive(eps, "eps")
         check_choice(normalise, NORMALISATIONS, "normalise")
