@@ -206,7 +206,8 @@ class MaskAugmentation(AddOn):
     Each Eq. 2 pseudo-label mode is a method named in `PSEUDO_LABELS`, called per scale with the
     recipe, the batch (frames, ``K``) and the outputs (the target's depths, the ``T_src_from_tgt``
     poses, and for the modes in `SOURCE_DEPTH_MODES` the sources' depths ``"source_depth"``
-    `{f: {s: (B, 1, H, W)}}` in mm, predicted without gradient).
+    `{f: {s: (B, 1, H, W)}}` in mm, detached: predicted in the joint DepthNet batch with
+    ``da_joint_forward``, else in no-grad passes of their own).
 
     ``"warped_source"`` (the paper's Eq. 2): for each source f, DepthNet's depth of the source frame
     at scale s is moved into the target view with the predicted pose by
