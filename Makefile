@@ -11,8 +11,8 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 
 # torch first, pinned, so that the package's "torch>=2.1" is already satisfied and no other
-# (multi-GB CUDA) build is pulled; then the package with its extras, editable.
-# The demo needs only the package; the tests and the docs add the dev and docs extras.
+# (multi-GB CUDA) build is pulled; then the package, editable. The demo needs only that; the tests
+# and the docs add the dev and docs extras.
 $(CORE_STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -e .
