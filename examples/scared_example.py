@@ -28,7 +28,7 @@ from selfsup_depth.config import coerce_value, config_fields, parse_overrides, p
 from selfsup_depth.data import create_dataset
 from selfsup_depth.data.synthetic import LumenConfig, write_scared
 from selfsup_depth.engine import TrainerConfig, train
-from selfsup_depth.evaluation import evaluate_depth, resize_depth
+from selfsup_depth.evaluation import FlatPredictions, evaluate_depth, resize_depth
 from selfsup_depth.metrics import DEPTH_METRIC_NAMES
 from selfsup_depth.recipes import RECIPES, create_recipe
 
@@ -213,7 +213,8 @@ def main(recipe_name: str, default_steps: int, argv: list[str] | None = None) ->
         train_data, test_data = datasets[key]
         test_loader = torch.utils.data.DataLoader(test_data, batch_size=8, shuffle=False, num_workers=0)
         label = NAMES[name] if run_preset is None or name != "mdass" else f"M-DASS (preset {run_preset})"
-        if not results:
+        if not results:  # the trivial baseline (a constant depth map) and the untrained network
+            results["flat baseline (constant depth)"] = evaluate_depth(FlatPredictions(), test_loader)
             results[f"{label} untrained"] = evaluate_depth(recipe, test_loader)
         start = time.perf_counter()
         trainer = TrainerConfig(

@@ -55,7 +55,8 @@ def test_scared_examples_render_a_cached_scared_layout_train_and_report(tmp_path
     (layout,) = cache.iterdir()
     assert (layout / "splits" / "test_files.txt").read_text().startswith("dataset3/keyframe1\t2")
     results = json.loads((run_dir / "results.json").read_text())
-    assert len(results) == 2 and all(np.isfinite(m["abs_rel"]) and m["num_frames"] == 2 for m in results.values())
+    assert len(results) == 3 and all(np.isfinite(m["abs_rel"]) and m["num_frames"] == 2 for m in results.values())
+    assert "flat baseline (constant depth)" in results
     assert [line for line in result.stdout.splitlines() if line.startswith("| ") and "trained" in line]
     picture = cv2.imread(str(run_dir / "predictions.png"))
     assert picture is not None and picture.shape == (4 * 64, 3 * 64, 3)  # input | prediction | ground truth
