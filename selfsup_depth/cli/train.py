@@ -420,7 +420,7 @@ def run_train(
             raise ValueError(f"--{', --'.join(frames_options)}: only --data frames reads them, not {run['data']!r}")
         if frames_options:
             data_options = {"options": {**data_options.get("options", {}), **frames_options}}
-        train_options = dict(data_options)
+        train_options: dict[str, Any] = dict(data_options)
         if create_dataset is None:  # uint8 samples: the engine builds the pyramids on its device
             train_options["output"] = "auto"
         # a resume may name another copy of the cache (it cannot change the samples: a stale one is refused)

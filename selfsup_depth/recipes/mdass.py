@@ -17,7 +17,7 @@ Choices the paper leaves open (each a config field, documented on the recipe pag
 - DepthNet sees the masked target alone (`DepthNet` is a single-image network, as in
   AF-SfMLearner); the paper's "concatenated with the source frame" is read as the usual pairing of
   the masked target with its sources in the pose and reprojection branches;
-- the unmasked and the masked target (and, for \(D'_s\), the source frames) go through DepthNet in
+- the unmasked and the masked target (and, for \\(D'_s\\), the source frames) go through DepthNet in
   one batch (``da_joint_forward``), so batch normalisation uses the same statistics for all;
 - \\(D'_s\\) (``da_pseudo_label="warped_source"``) is the source depth at the same scale, lifted,
   moved into the target camera and sampled at the Eq. 1 correspondences of the unmasked target's
