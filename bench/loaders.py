@@ -146,14 +146,11 @@ def main() -> None:
             "floor: memmap rows only": MemmapFloor(cache, rows),
         }
         n = len(today)
-        # An epoch of the fixture is 3 batches; the fast contenders cycle through it for
-        # --fast-epoch batches, so that a round measures batches, not the start of an epoch.
-        # The decoding contenders cycle for a whole number of batches per worker (4 batches with 2
-        # workers), so that no worker idles at the end of an epoch while the other decodes.
+        # epochs that cycle through the fixture (see the module docstring)
         fast = ("cached loader: frame cache, uint8 frames", "floor: memmap rows only")
         cycled = [i % n for i in range(args.fast_epoch * args.batch)]
-        slow_batches = max(1, args.workers) * math.ceil(n / args.batch / max(1, args.workers))
-        slow = [i % n for i in range(slow_batches * args.batch)]
+        workers = max(1, args.workers)
+        slow = [i % n for i in range(workers * math.ceil(n / args.batch / workers) * args.batch)]
         loaders = {
             name: DataLoader(dataset, sampler=cycled if name in fast else slow, **loader_args)
             for name, dataset in contenders.items()

@@ -262,12 +262,24 @@ def test_train_reads_uint8_frames_from_the_cache_and_refuses_a_stale_one(tmp_pat
         return original(self, *args, **kwargs)
 
     monkeypatch.setattr(FrameCache, "lookup", spy)
+    from selfsup_depth.engine import trainer as trainer_module
+
+    forms = []
+    prepare = trainer_module.prepare_batch
+
+    def record(batch, *args, **kwargs):  # what the training loop hands to prepare_batch
+        forms.append(("color_uint8" in batch, batch["color_uint8"][0].dtype if "color_uint8" in batch else None))
+        return prepare(batch, *args, **kwargs)
+
+    monkeypatch.setattr(trainer_module, "prepare_batch", record)
     train = ["train", "--recipe", "monodepth2", "--data", "scared", "--data-root", str(root)]
-    settings = ["--set", "height=64", "--set", "width=64", "--set", "encoder_weights=none", "--batch-size", "2", "--set", "trainer.num_workers=0"]
+    settings = ["--set", "height=64", "--set", "width=64", "--set", "encoder_weights=none", "--batch-size", "2"]
+    settings += ["--set", "trainer.num_workers=0"]  # in-process loading, so the spies see the reads
     run_dir = tmp_path / "run"
     argv = [*train, "--cache-dir", str(out), *settings, "--max-steps", "1", "--no-val", "--run-dir", str(run_dir)]
     assert main([*argv, "--no-progress"]) == 0, capsys.readouterr().err
     assert seen, "no frame was read from the cache"
+    assert forms and all(form == (True, torch.uint8) for form in forms), forms  # uint8 frames, not pyramids
     config = {"height": 64, "width": 64, "scales": (0, 1, 2, 3)}
     assert "color_uint8" in create_dataset("scared", root=root, split="train", config=config, output="auto")[0]
     assert json.loads((run_dir / "config.json").read_text())["run"]["cache_dir"] == str(out)

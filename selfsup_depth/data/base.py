@@ -66,7 +66,7 @@ from selfsup_depth.data.cache import FrameCache, FrameLookup, resized_frame
 from selfsup_depth.data.io import read_bgr, resize_image, uint8_to_float
 from selfsup_depth.data.splits import SplitLine, parse_split_lines, read_split_file
 
-__all__ = ["OUTPUTS", "FrameSequenceDataset", "Split", "resized_frame"]
+__all__ = ["OUTPUTS", "FrameSequenceDataset", "Split", "intrinsics_entry", "resized_frame"]
 
 OUTPUTS = ("pyramid", "uint8")
 """The sample forms of the loaders (``output``): float pyramids, or uint8 frames for the training engine."""
@@ -75,6 +75,19 @@ logger = logging.getLogger(__name__)
 
 Split = str | os.PathLike | Sequence[str | SplitLine] | None
 Sample = dict[str, Any]
+
+
+def intrinsics_entry(K_levels: torch.Tensor, output: str) -> Any:
+    """A sample's ``K`` from every scale's K `(S, 3, 3)`: the dict ``{scale: (3, 3)}`` of pyramid
+    samples, or the `(S, 3, 3)` tensor itself for uint8 samples (one tensor for the workers to send;
+    `selfsup_depth.engine.batch.prepare_batch` unstacks it on the device).
+
+    Examples:
+        >>> levels = torch.eye(3).expand(2, 3, 3)
+        >>> sorted(intrinsics_entry(levels, "pyramid")), intrinsics_entry(levels, "uint8").shape
+        ([0, 1], torch.Size([2, 3, 3]))
+    """
+    return dict(enumerate(K_levels)) if output == "pyramid" else K_levels
 
 
 @contextlib.contextmanager
@@ -440,17 +453,14 @@ class FrameSequenceDataset(Dataset):
         for s in range(self.num_scales):
             K_stack[s, 0] *= self.width // 2**s
             K_stack[s, 1] *= self.height // 2**s
-        K_all = torch.from_numpy(K_stack)
-        K_scaled: Any = K_all  # uint8 samples: (S, 3, 3), unstacked on the device by prepare_batch
         if self.output == "pyramid":
             frames = {f: self._pyramid(frames_u8[f]) for f in self.frame_ids}
             images: Sample = {"color": frames, "color_aug": frames}
-            K_scaled = dict(enumerate(K_all))
         else:
             images = {"color_uint8": {f: torch.from_numpy(frames_u8[f]) for f in self.frame_ids}}
         sample: Sample = {
             **images,
-            "K": K_scaled,
+            "K": intrinsics_entry(torch.from_numpy(K_stack), self.output),
             "K_norm": K_norm,
             "paths": paths,
             "sequence": line.folder,

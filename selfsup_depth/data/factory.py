@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from selfsup_depth.data.augmentation import AugmentConfig, augment_config, draw_augmentation
-from selfsup_depth.data.base import OUTPUTS, FrameSequenceDataset
+from selfsup_depth.data.base import OUTPUTS, FrameSequenceDataset, intrinsics_entry
 from selfsup_depth.data.registry import DatasetNames, get_dataset_spec
 from selfsup_depth.data.synthetic import SyntheticLumenDataset
 from selfsup_depth.geometry import intrinsics_for_scale, pixel_to_normalized_intrinsics
@@ -36,6 +36,9 @@ DATASETS = DatasetNames("train")
 """The names `create_dataset` accepts: a live view of the registry (compares equal to a tuple)."""
 
 TRAIN_SPLITS = ("train", "val", "test")
+
+CREATE_OUTPUTS = (*OUTPUTS, "auto")
+"""`create_dataset`'s ``output`` choices: the loaders' forms, and ``"auto"`` (uint8 where the dataset can)."""
 
 logger = logging.getLogger(__name__)
 
@@ -108,14 +111,12 @@ class SyntheticTrainingDataset(torch.utils.data.Dataset):
         else:
             images = {"color_uint8": {f: (raw[key].clamp(0, 1) * 255).round().to(torch.uint8) for f, key in keys}}
         K_norm = pixel_to_normalized_intrinsics(raw["K"].float(), height, width)
-        K_levels = [intrinsics_for_scale(K_norm, height, width, s) for s in range(self.num_scales)]
-        # pyramids: K[scale]; uint8 samples: one (S, 3, 3) tensor, unstacked by prepare_batch
-        K: Any = dict(enumerate(K_levels)) if self.output == "pyramid" else torch.stack(K_levels)
+        K_levels = torch.stack([intrinsics_for_scale(K_norm, height, width, s) for s in range(self.num_scales)])
         draws = draw_augmentation(self.augment, index)
         return {
             **images,
             **({} if draws is None else {"augment": draws}),
-            "K": K,
+            "K": intrinsics_entry(K_levels, self.output),
             "K_norm": K_norm,
             "depth_gt": raw["depth"].float(),
             "T_src_from_tgt": {-1: raw["T_prev_from_tgt"], 1: raw["T_next_from_tgt"]},
@@ -166,8 +167,8 @@ def create_dataset(
     spec = get_dataset_spec(name, kind="train", what="data")
     if split not in TRAIN_SPLITS:
         raise ValueError(f"split: expected one of {TRAIN_SPLITS}, got {split!r}")
-    if output not in (*OUTPUTS, "auto"):
-        raise ValueError(f"output: expected one of {(*OUTPUTS, 'auto')}, got {output!r}")
+    if output not in CREATE_OUTPUTS:
+        raise ValueError(f"output: expected one of {CREATE_OUTPUTS}, got {output!r}")
     augmentation = augment_config(augment, default=split == "train")
     if augmentation is not None and split != "train":
         raise ValueError(f"augment: the training augmentation is for the 'train' split only, not {split!r}")

@@ -69,10 +69,10 @@ class MaskAugmentationConfig:
             target view with the predicted pose (\(D'_s\)), over \(M_t\) and the pixels that
             source sees, averaged over the sources; ``"unmasked"`` (JDACS' choice): the unmasked
             target's prediction at the same scale. Both are detached.
-        da_normalise: ``"mean"``: each image's Eq. 2 L1 is divided by the mean of its pseudo-label
-            (scale-free; the paper gives neither the unit nor the weight of Eq. 2, and in absolute
-            units the term grows with the depth scale that self-supervision leaves free); ``"none"``:
-            the L1 in the depth unit, as the equation is printed (see `losses.masked_depth_l1`).
+        da_normalise: ``"none"`` (the default): the Eq. 2 L1 in the depth unit, as the equation is
+            printed; ``"mean"``: each image's L1 divided by the mean of its pseudo-label (scale-free;
+            the paper gives neither the unit nor the weight of Eq. 2, and in absolute units the term
+            grows with the depth scale that self-supervision leaves free). See `losses.masked_depth_l1`.
         da_joint_forward: run the unmasked and the masked target (and, for ``"warped_source"``, the
             source frames whose depths make \(D'_s\)) through DepthNet as one batch, so that batch
             normalisation normalises the prediction and its pseudo-label with the same statistics
