@@ -22,9 +22,7 @@ frames come in one of two forms (``output``):
   from them on the training device, bit for bit the pyramid above::
 
     sample["color_uint8"][frame_id]       (3, H, W) uint8 RGB
-    sample["K"]                           (S, 3, 3) float32: every scale's K in one tensor (one
-                                          tensor, not S, for the workers to pass on); `prepare_batch`
-                                          turns it into the dict ``K[scale]`` of the pyramid form
+    sample["K"]                           (S, 3, 3) float32, every scale's K (`data.samples.intrinsics_entry`)
 
 and the rest is the same in both::
 
@@ -64,30 +62,15 @@ from torch.utils.data import Dataset
 from selfsup_depth.data.augmentation import AugmentConfig, augment_config, draw_augmentation
 from selfsup_depth.data.cache import FrameCache, FrameLookup, resized_frame
 from selfsup_depth.data.io import read_bgr, resize_image, uint8_to_float
+from selfsup_depth.data.samples import OUTPUTS, intrinsics_entry
 from selfsup_depth.data.splits import SplitLine, parse_split_lines, read_split_file
 
-__all__ = ["OUTPUTS", "FrameSequenceDataset", "Split", "intrinsics_entry", "resized_frame"]
-
-OUTPUTS = ("pyramid", "uint8")
-"""The sample forms of the loaders (``output``): float pyramids, or uint8 frames for the training engine."""
+__all__ = ["OUTPUTS", "FrameSequenceDataset", "Split", "resized_frame"]
 
 logger = logging.getLogger(__name__)
 
 Split = str | os.PathLike | Sequence[str | SplitLine] | None
 Sample = dict[str, Any]
-
-
-def intrinsics_entry(K_levels: torch.Tensor, output: str) -> Any:
-    """A sample's ``K`` from every scale's K `(S, 3, 3)`: the dict ``{scale: (3, 3)}`` of pyramid
-    samples, or the `(S, 3, 3)` tensor itself for uint8 samples (one tensor for the workers to send;
-    `selfsup_depth.engine.batch.prepare_batch` unstacks it on the device).
-
-    Examples:
-        >>> levels = torch.eye(3).expand(2, 3, 3)
-        >>> sorted(intrinsics_entry(levels, "pyramid")), intrinsics_entry(levels, "uint8").shape
-        ([0, 1], torch.Size([2, 3, 3]))
-    """
-    return dict(enumerate(K_levels)) if output == "pyramid" else K_levels
 
 
 @contextlib.contextmanager

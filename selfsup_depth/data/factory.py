@@ -25,8 +25,9 @@ import torch
 import torch.nn.functional as F
 
 from selfsup_depth.data.augmentation import AugmentConfig, augment_config, draw_augmentation
-from selfsup_depth.data.base import OUTPUTS, FrameSequenceDataset, intrinsics_entry
+from selfsup_depth.data.base import FrameSequenceDataset
 from selfsup_depth.data.registry import DatasetNames, get_dataset_spec
+from selfsup_depth.data.samples import OUTPUTS, intrinsics_entry
 from selfsup_depth.data.synthetic import SyntheticLumenDataset
 from selfsup_depth.geometry import intrinsics_for_scale, pixel_to_normalized_intrinsics
 
