@@ -173,6 +173,7 @@ def convert_published_model(
             "num_layers": published.num_layers,
             "scales": published.scales,
             "encoder_weights": "none",  # the weights come from the folder
+            **_stereo_settings(published.use_stereo, options),
         },
     )
     with weights_from_checkpoint():  # every initial weight is replaced or, for a network the folder lacks, unused
@@ -212,6 +213,20 @@ def convert_published_model(
     result = ConversionResult(path=path, recipe=recipe_name, state=state, published=published)
     logger.info("converted %s", result.describe())
     return result
+
+
+def _stereo_settings(use_stereo: bool | None, options: dict[str, Any] | None) -> dict[str, Any]:
+    """``use_stereo`` and ``frame_ids`` of a published model trained with stereo (Monodepth2's S or MS):
+    its temporal frame ids from the training options (without Monodepth2's appended ``"s"``)."""
+    if not use_stereo:
+        return {}
+    settings: dict[str, Any] = {"use_stereo": True}
+    frame_ids = (options or {}).get("frame_ids")
+    if isinstance(frame_ids, list) and all(isinstance(f, (int, str)) for f in frame_ids):
+        temporal = tuple(f for f in frame_ids if isinstance(f, int) and not isinstance(f, bool))
+        if 0 in temporal:
+            settings["frame_ids"] = temporal
+    return settings
 
 
 # -- starting a training run from a model file ----------------------------------------------------------

@@ -196,6 +196,6 @@ def run_cache(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as err:
             say(f"selfsup-depth cache: failed: {err}", error=True)
             return EXIT_FAILED
-    frames = len({d.frame_relpath(d.image_path(line, f)) for d in datasets for line in d.lines for f in d.frame_ids})
+    frames = len({d.frame_relpath(path) for d in datasets for line in d.lines for _, path in d.line_frame_paths(line)})
     say(f"cached {frames} frames at {height}x{width} in {out} (read it with create_dataset(..., cache_dir=...))")
     return EXIT_OK

@@ -30,6 +30,16 @@ def _int_at_least(minimum: int):
     return parse
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of mm, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number of mm, got {text!r}")
+    return value
+
+
 def add_render_parser(subparsers) -> argparse.ArgumentParser:
     """Add the `render` subcommand to the `selfsup-depth` parser.
 
@@ -51,6 +61,17 @@ def add_render_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--size", type=_size, default=(256, 320), help="HEIGHTxWIDTH (default 256x320)")
     parser.add_argument("--seed", type=_int_at_least(0), default=0, help="non-negative seed (default 0)")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    parser.add_argument(
+        "--stereo",
+        action="store_true",
+        help="also render a rectified right camera (image_03, its depth, endoscope_calibration.yaml)",
+    )
+    parser.add_argument(
+        "--stereo-baseline-mm",
+        type=_positive_float,
+        default=None,
+        help="the right camera's baseline in mm (implies --stereo; default 4.14, SCARED dataset 1's calibration)",
+    )
     parser.add_argument(
         "--threads",
         type=_int_at_least(1),
@@ -85,7 +106,11 @@ def run_render(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from selfsup_depth.data.synthetic import write_scared
+    from selfsup_depth.data.synthetic.scared_layout import SCARED_BASELINE_MM
 
+    baseline = args.stereo_baseline_mm
+    if baseline is None and args.stereo:
+        baseline = SCARED_BASELINE_MM
     if args.threads is not None:
         torch.set_num_threads(args.threads)
 
@@ -105,9 +130,11 @@ def run_render(args: argparse.Namespace) -> int:
                 overwrite=args.overwrite,
                 progress=progress,
                 workers=args.workers,
+                stereo_baseline_mm=baseline,
             )
         except FileExistsError as error:
             say(f"selfsup-depth render: error: {error}", error=True)
             return EXIT_FAILED
-    say(f"wrote {args.sequences} sequence(s) x {args.frames} frames at {args.size[0]}x{args.size[1]} to {root}")
+    stereo = "" if baseline is None else f" (stereo, baseline {baseline:g} mm)"
+    say(f"wrote {args.sequences} sequence(s) x {args.frames} frames at {args.size[0]}x{args.size[1]}{stereo} to {root}")
     return EXIT_OK

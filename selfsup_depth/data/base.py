@@ -9,33 +9,8 @@ and poses where the format has them, draws the training augmentation
 (``on_error="raise"`` or ``"skip"``). A subclass says where the files are and how to decode its
 depth; see :mod:`selfsup_depth.data.scared` for an example.
 
-A sample is a plain dict that `torch.utils.data.default_collate` batches (no tuple keys). Its
-frames come in one of two forms (``output``):
-
-- ``output="pyramid"`` (default): float pyramids, ready for a recipe or an evaluation::
-
-    sample["color"][frame_id][scale]      (3, H / 2**s, W / 2**s) float32 RGB in [0, 1]
-    sample["color_aug"][frame_id][scale]  the same after `transform` (the same tensors when None)
-
-- ``output="uint8"`` (training): one uint8 frame per id at the output size, a quarter of the bytes
-  of one float level; `selfsup_depth.engine.batch.prepare_batch` builds ``color`` and ``color_aug``
-  from them on the training device, bit for bit the pyramid above::
-
-    sample["color_uint8"][frame_id]       (3, H, W) uint8 RGB
-    sample["K"]                           (S, 3, 3) float32, every scale's K (`data.samples.intrinsics_entry`)
-
-and the rest is the same in both::
-
-    sample["augment"]                     the augmentation draws, when `augment` is on
-    sample["K"][scale]                    (3, 3) float32 pixel intrinsics of that scale (pyramids)
-    sample["K_norm"]                      (3, 3) float32 intrinsics normalised by the image size
-    sample["depth_gt"]                    (1, Hg, Wg) float32 depth in the dataset's unit, 0 = invalid
-    sample["depth_mask"]                  (1, Hg, Wg) bool, where the format has validity masks
-    sample["depth_path"]                  str, with depth_gt
-    sample["T_cam_from_world"]            (4, 4) float32 pose of the target frame, where known
-    sample["T_src_from_tgt"][frame_id]    (4, 4) float32 for each source frame, with the pose
-    sample["paths"][frame_id]             str
-    sample["sequence"], sample["frame_index"], sample["side"]
+A sample is a plain dict that `torch.utils.data.default_collate` batches; its layout, in the two
+forms ``output`` chooses and with ``stereo``, is in :mod:`selfsup_depth.data.samples`.
 
 Resizing: each frame is cropped (optional ``crop``), resized to ``height x width`` with
 `cv2.INTER_AREA` (box antialiasing when shrinking, `cv2.INTER_LINEAR` when enlarging) and rounded to
@@ -48,10 +23,9 @@ shift of a resize, so `cx`, `cy` are up to 0.5 px off at each level, as in Monod
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -63,26 +37,15 @@ from selfsup_depth.data.augmentation import AugmentConfig, augment_config, draw_
 from selfsup_depth.data.bad_frames import SKIPPED_KEY
 from selfsup_depth.data.cache import FrameCache, FrameLookup, resized_frame
 from selfsup_depth.data.io import read_bgr, resize_image, uint8_to_float
-from selfsup_depth.data.samples import OUTPUTS, intrinsics_entry
-from selfsup_depth.data.splits import SplitLine, parse_split_lines, read_split_file
+from selfsup_depth.data.samples import OUTPUTS, STEREO_ID, FrameId, intrinsics_entry
+from selfsup_depth.data.splits import SplitLine, describe_missing, naming_line, parse_split_lines, read_split_file
 
-__all__ = ["OUTPUTS", "FrameSequenceDataset", "Split", "resized_frame"]
+__all__ = ["OUTPUTS", "STEREO_ID", "FrameId", "FrameSequenceDataset", "Split", "resized_frame"]
 
 logger = logging.getLogger(__name__)
 
 Split = str | os.PathLike | Sequence[str | SplitLine] | None
 Sample = dict[str, Any]
-
-
-@contextlib.contextmanager
-def _naming_line(line: SplitLine) -> Iterator[None]:
-    """Re-raise file and value errors with the split line appended to the message."""
-    try:
-        yield
-    except FileNotFoundError as err:
-        raise FileNotFoundError(f"{err} [split line {line.describe()}]") from err
-    except ValueError as err:
-        raise ValueError(f"{err} [split line {line.describe()}]") from err
 
 
 class FrameSequenceDataset(Dataset):
@@ -115,6 +78,9 @@ class FrameSequenceDataset(Dataset):
         cache_dir: a frame cache built for this data and size (:mod:`selfsup_depth.data.cache`):
             frames are read from it instead of decoding the files; depth and poses still come from
             the files.
+        stereo: also read the other camera's frame of each target (frame id ``"s"``) and the
+            ``stereo_T`` between the two (module docs); formats with a second camera only
+            (:meth:`stereo_image_path`, :meth:`stereo_transform`).
         on_error: `"raise"` (default) fails on the first missing or corrupt file; `"skip"` logs a
             warning naming the file and the split line, drops lines with missing files at
             construction, and replaces a sample that fails to load by the next one that loads
@@ -124,7 +90,8 @@ class FrameSequenceDataset(Dataset):
     Raises:
         FileNotFoundError: a missing root, split file or data file (with `on_error="raise"`), naming the
             file and the split line.
-        ValueError: a bad argument, a malformed split line, or an empty split.
+        ValueError: a bad argument, a malformed split line, an empty split, or `stereo` for a format
+            without a second camera.
         selfsup_depth.data.cache.StaleCacheError: `cache_dir` was built from other files or at another size.
 
     Examples:
@@ -147,6 +114,8 @@ class FrameSequenceDataset(Dataset):
 
     has_depth: ClassVar[bool] = False
     has_pose: ClassVar[bool] = False
+    has_stereo: ClassVar[bool] = False
+    """Whether the format has a second camera (`stereo=True` then reads it)."""
 
     def __init__(
         self,
@@ -166,6 +135,7 @@ class FrameSequenceDataset(Dataset):
         output: str = "pyramid",
         augment: bool | AugmentConfig | dict[str, Any] | None = None,
         cache_dir: str | os.PathLike | None = None,
+        stereo: bool = False,
     ) -> None:
         if on_error not in ("raise", "skip"):
             raise ValueError(f"on_error: expected 'raise' or 'skip', got {on_error!r}")
@@ -183,6 +153,13 @@ class FrameSequenceDataset(Dataset):
             raise FileNotFoundError(f"data root {str(self.root)!r} does not exist or is not a folder")
         self.height, self.width, self.num_scales = int(height), int(width), int(num_scales)
         self.frame_ids = frame_ids
+        if not isinstance(stereo, bool):
+            raise TypeError(f"stereo: expected a bool, got {type(stereo).__name__}")
+        if stereo and not self.has_stereo:
+            raise ValueError(f"stereo: {type(self).__name__} has no second camera to read a stereo frame from")
+        self.stereo = stereo
+        self.sample_frame_ids: tuple[FrameId, ...] = (*frame_ids, STEREO_ID) if stereo else frame_ids
+        """The frame ids of a sample: `frame_ids`, then ``"s"`` with `stereo`."""
         self.load_depth = bool(load_depth) and self.has_depth
         self.load_pose = bool(load_pose) and self.has_pose
         self.crop = None if crop is None else (int(crop[0]), int(crop[1]), int(crop[2]), int(crop[3]))
@@ -191,8 +168,8 @@ class FrameSequenceDataset(Dataset):
         self.output = "pyramid"
         self.augment: AugmentConfig | None = None
         self.frame_cache: FrameLookup | None = None
-        self._read_order = (0, *(f for f in self.frame_ids if f != 0))  # the target first: it sets size and box
-        self._line_paths: dict[tuple[str, int, str], list[tuple[int, Path, str]]] = {}
+        self._read_order = (0, *(f for f in self.sample_frame_ids if f != 0))  # the target first: it sets the size
+        self._line_paths: dict[tuple[str, int, str], list[tuple[FrameId, Path, str]]] = {}
         self.configure(output=output, augment=augment)
         self._bad: dict[int, str] = {}  # on_error="skip": the samples that failed to load, and why
         lines = self._parse_split(split)
@@ -250,6 +227,19 @@ class FrameSequenceDataset(Dataset):
         """`(4, 4)` float64 `T_cam_from_world` of the frame at `offset` (formats with poses)."""
         raise NotImplementedError
 
+    def stereo_image_path(self, line: SplitLine) -> Path:
+        """The other camera's frame taken with the target of `line` (formats with `has_stereo`)."""
+        raise NotImplementedError
+
+    def stereo_transform(self, line: SplitLine) -> np.ndarray:
+        """`(4, 4)` float64 `T_src_from_tgt` of the other camera of `line` (target: the line's camera),
+        translation in the depth unit (formats with `has_stereo`)."""
+        raise NotImplementedError
+
+    def stereo_files(self, line: SplitLine) -> list[Path]:
+        """The files `stereo_transform` reads for `line` (a calibration), checked at construction with `stereo`."""
+        return []
+
     def extra_files(self, line: SplitLine) -> list[Path]:
         """Other files a line needs (calibration, pose files), checked at construction."""
         return []
@@ -287,11 +277,21 @@ class FrameSequenceDataset(Dataset):
             return parse_split_lines(item for item in items if isinstance(item, str))
         raise TypeError("split: expected a file path, a list of strings or a list of SplitLine")
 
+    def frame_path(self, line: SplitLine, frame_id: FrameId) -> Path:
+        """The frame file of `frame_id` of `line`: :meth:`image_path` at an offset, or the stereo frame (``"s"``)."""
+        return self.stereo_image_path(line) if frame_id == STEREO_ID else self.image_path(line, int(frame_id))
+
+    def line_frame_paths(self, line: SplitLine) -> list[tuple[FrameId, Path]]:
+        """`(frame id, file)` of every frame a sample of `line` reads (`sample_frame_ids`)."""
+        return [(frame_id, self.frame_path(line, frame_id)) for frame_id in self.sample_frame_ids]
+
     def required_files(self, line: SplitLine) -> list[Path]:
-        """Every file `line` needs: its frames, its depth when loaded, and :meth:`extra_files`."""
-        files = [self.image_path(line, offset) for offset in self.frame_ids]
+        """Every file `line` needs: its frames, its depth when loaded, the stereo files and :meth:`extra_files`."""
+        files = [path for _, path in self.line_frame_paths(line)]
         if self.load_depth:
             files.append(self.depth_path(line))
+        if self.stereo:
+            files += self.stereo_files(line)
         return files + self.extra_files(line)
 
     def _check_files(self, lines: list[SplitLine]) -> list[SplitLine]:
@@ -307,12 +307,12 @@ class FrameSequenceDataset(Dataset):
 
         kept, dropped = [], []
         for line in lines:
-            with _naming_line(line):
+            with naming_line(line):
                 missing = next((path for path in self.required_files(line) if not exists(path)), None)
             if missing is None:
                 kept.append(line)
                 continue
-            message = f"{self._describe_missing(missing)} [split line {line.describe()}]"
+            message = f"{describe_missing(missing)} [split line {line.describe()}]"
             if self.on_error == "raise":
                 raise FileNotFoundError(message)
             dropped.append(message)
@@ -321,14 +321,6 @@ class FrameSequenceDataset(Dataset):
                 "skipping %d of %d split lines with missing files; first: %s", len(dropped), len(lines), dropped[0]
             )
         return kept
-
-    def _describe_missing(self, path: Path) -> str:
-        folder = path.parent
-        while folder != folder.parent and not folder.exists():
-            folder = folder.parent
-        if folder == path.parent:
-            return f"file {str(path)!r} not found"
-        return f"file {str(path)!r} not found ({str(folder)!r} has no {path.relative_to(folder).parts[0]!r})"
 
     def __len__(self) -> int:
         return len(self.lines)
@@ -352,7 +344,7 @@ class FrameSequenceDataset(Dataset):
 
     def _load(self, index: int) -> Sample:
         line = self.lines[index]
-        with _naming_line(line):
+        with naming_line(line):
             sample = self._build(line)
         draws = draw_augmentation(self.augment, index)
         if draws is not None:
@@ -389,13 +381,17 @@ class FrameSequenceDataset(Dataset):
             pyramid[scale] = uint8_to_float(level)
         return pyramid
 
-    def _read_frames(self, line: SplitLine) -> tuple[dict[int, np.ndarray], dict[int, str], tuple[int, int], Any]:
+    def _read_frames(
+        self, line: SplitLine
+    ) -> tuple[dict[FrameId, np.ndarray], dict[FrameId, str], tuple[int, int], Any]:
         """The `(3, height, width)` uint8 frames of `line` (from the cache or the files), their paths,
         the stored frame size and the crop box."""
-        frames, paths, image_size, box = {}, {}, (0, 0), (0, 0, 0, 0)
+        frames: dict[FrameId, np.ndarray] = {}
+        paths: dict[FrameId, str] = {}
+        image_size, box = (0, 0), (0, 0, 0, 0)
         key = (line.folder, line.frame, line.side)
         if key not in self._line_paths:  # per process, as the files of a line never change
-            self._line_paths[key] = [(offset, self.image_path(line, offset), "") for offset in self._read_order]
+            self._line_paths[key] = [(f, self.frame_path(line, f), "") for f in self._read_order]
             if self.frame_cache is not None:
                 self._line_paths[key] = [(o, p, self.frame_relpath(p)) for o, p, _ in self._line_paths[key]]
         target_path = self._line_paths[key][0][1]
@@ -442,10 +438,10 @@ class FrameSequenceDataset(Dataset):
             K_stack[s, 0] *= self.width // 2**s
             K_stack[s, 1] *= self.height // 2**s
         if self.output == "pyramid":
-            frames = {f: self._pyramid(frames_u8[f]) for f in self.frame_ids}
+            frames = {f: self._pyramid(frames_u8[f]) for f in self.sample_frame_ids}
             images: Sample = {"color": frames, "color_aug": frames}
         else:
-            images = {"color_uint8": {f: torch.from_numpy(frames_u8[f]) for f in self.frame_ids}}
+            images = {"color_uint8": {f: torch.from_numpy(frames_u8[f]) for f in self.sample_frame_ids}}
         sample: Sample = {
             **images,
             "K": intrinsics_entry(torch.from_numpy(K_stack), self.output),
@@ -458,6 +454,11 @@ class FrameSequenceDataset(Dataset):
         if self.transform is not None:
             sample["color_aug"] = {f: {s: t.clone() for s, t in levels.items()} for f, levels in frames.items()}
         sample.update(self.extra_entries(line, image_size, box))
+        if self.stereo:
+            stereo_T = np.asarray(self.stereo_transform(line), dtype=np.float64)
+            if stereo_T.shape != (4, 4) or not np.isfinite(stereo_T).all():
+                raise ValueError(f"stereo_T of {line.folder!r}: expected a finite 4x4 transform, got {stereo_T.shape}")
+            sample["stereo_T"] = torch.from_numpy(stereo_T.astype(np.float32))
         if self.load_depth:
             sample.update(self.depth_sample(line, image_size, box, K_norm))
         if self.load_pose:

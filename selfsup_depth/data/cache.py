@@ -254,11 +254,7 @@ class FrameCache:
 
 def cache_frames(dataset: FrameSequenceDataset) -> list[tuple[str, Any]]:
     """`(relative path, split line)` of every frame `dataset` reads, in order, with repeats."""
-    return [
-        (dataset.frame_relpath(dataset.image_path(line, offset)), line)
-        for line in dataset.lines
-        for offset in dataset.frame_ids
-    ]
+    return [(dataset.frame_relpath(path), line) for line in dataset.lines for _, path in dataset.line_frame_paths(line)]
 
 
 _BUILD_DATASETS: list[FrameSequenceDataset] = []  # the datasets of the build, in each worker process
@@ -351,8 +347,8 @@ def build_frame_cache(
     jobs: dict[str, tuple[int, str, int, int]] = {}
     for which, dataset in enumerate(datasets):
         for line_index, line in enumerate(dataset.lines):
-            for offset in dataset.frame_ids:
-                relpath = dataset.frame_relpath(dataset.image_path(line, offset))
+            for _, path in dataset.line_frame_paths(line):
+                relpath = dataset.frame_relpath(path)
                 if relpath not in jobs:
                     jobs[relpath] = (len(jobs), str(Path(root) / relpath), which, line_index)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -145,7 +145,8 @@ def create_dataset(
         name: one of `DATASETS`.
         root: data folder (required for real datasets; unused for ``"synthetic"``).
         split: ``"train"``, ``"val"`` or ``"test"``.
-        config: a recipe config (its ``height``, ``width`` and ``scales``), or None for 256x320.
+        config: a recipe config (its ``height``, ``width``, ``scales``, ``frame_ids`` and
+            ``use_stereo``), or None for 256x320.
             Synthetic data also reads ``synthetic_sequences`` and ``synthetic_frames`` when present.
         output: ``"pyramid"`` (float pyramids, usable as they are), ``"uint8"`` (uint8 frames for
             the training engine, which builds the pyramids on its device: a quarter of the bytes
@@ -161,7 +162,8 @@ def create_dataset(
 
     Raises:
         ValueError: an unknown name or split, augmentation asked for on ``"val"`` / ``"test"``, a
-            cache for data without files, or a builder whose dataset cannot take these options.
+            cache for data without files, ``use_stereo`` for data without a second camera, or a
+            builder whose dataset cannot take these options.
         FileNotFoundError: a real dataset's root or split file is missing, or no cache at `cache_dir`.
         selfsup_depth.data.cache.StaleCacheError: `cache_dir` does not match the data (says why).
     """
@@ -179,6 +181,12 @@ def create_dataset(
     if root is None and spec.needs_root:
         raise FileNotFoundError(f"data_root: the {name!r} dataset needs --data-root")
     dataset = spec.builder("train")(root=None if root is None else Path(root), split=split, config=values)
+    if values.get("use_stereo") and not getattr(dataset, "stereo", False):
+        raise ValueError(
+            f"use_stereo: the {name!r} data gives no stereo frames ({type(dataset).__name__}); stereo "
+            "training reads a SCARED-layout folder with right frames (image_03) and each keyframe's "
+            "endoscope_calibration.yaml (--data scared; selfsup-depth render --stereo writes one)"
+        )
     if cache_dir is not None and not isinstance(dataset, FrameSequenceDataset):
         raise ValueError(
             f"cache_dir: the {name!r} dataset does not read frame files ({type(dataset).__name__}); "

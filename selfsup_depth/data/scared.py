@@ -22,11 +22,22 @@ The offsets are explicit (``image_index_offset``, ``gt_index_offset``) because p
 IID-SfMLearner reads ``scene_points{frame:06d}`` for frame ``frame`` with the same split files
 (``gt_index_offset=0``). Depth is Z of the scene-points TIFF in mm (:func:`read_scared_depth`);
 intrinsics are AF-SfMLearner's fixed normalised K for every keyframe.
+
+Stereo (``stereo=True``): the other view of each target (``image_03`` beside ``image_02``, ``right``
+beside ``left``) and the keyframe's ``endoscope_calibration.yaml`` (SCARED's OpenCV file, in the
+keyframe folder: ``R``, ``T`` with ``X_right = R X_left + T``, ``T`` in mm;
+:func:`read_scared_calibration`). The stereo warp treats the two views as rectified, with one K:
+SCARED's released videos are not rectified (dataset 1: right cx - left cx = 91 px), so rectify them
+first (``cv2.stereoRectify``) and write the rectified calibration (``R`` = I, ``T`` = (-baseline, 0, 0),
+``M1`` = ``M2``); the loader warns, once per folder, when a calibration does not look rectified.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
+import math
 import os
 import re
 from collections.abc import Callable, Sequence
@@ -41,9 +52,11 @@ from selfsup_depth.data.io import read_unchanged
 from selfsup_depth.data.splits import SplitLine
 
 __all__ = [
+    "CALIBRATION_FILE",
     "POSE_READINGS",
     "SCARED_K_NORM",
     "SCAREDDataset",
+    "read_scared_calibration",
     "read_scared_depth",
     "read_scared_pose",
     "read_scene_points_view",
@@ -56,6 +69,90 @@ SCARED_K_NORM = np.array([[0.82, 0.0, 0.5], [0.0, 1.02, 0.5], [0.0, 0.0, 1.0]])
 """AF-SfMLearner's normalised intrinsics for all of SCARED (about 1050 x 1044 px at 1280x1024)."""
 
 _LAYOUT_OFFSETS = {"af": (0, -1), "endodac": (-1, -1)}  # (image, ground truth) index offsets
+
+CALIBRATION_FILE = "endoscope_calibration.yaml"
+"""SCARED's per-keyframe stereo calibration (OpenCV FileStorage YAML), in the keyframe folder."""
+
+logger = logging.getLogger(__name__)
+
+
+def read_scared_calibration(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The stereo calibration of a SCARED keyframe, from its ``endoscope_calibration.yaml``.
+
+    SCARED's file is an OpenCV FileStorage YAML with ``M1``, ``D1`` (left K and distortion),
+    ``M2``, ``D2`` (right) and ``R``, ``T``: the left-to-right rotation and translation in mm,
+    ``X_right = R X_left + T`` (so a right camera to the left camera's +x has ``T[0] < 0``).
+
+    Args:
+        path: the calibration file.
+
+    Returns:
+        ``{"R": (3, 3), "T": (3,)}`` float64, with ``"M1"``, ``"M2"`` `(3, 3)` and ``"D1"``, ``"D2"``
+        (flattened) where the file has them.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: it is not an OpenCV YAML, or its ``R`` or ``T`` is missing, mis-shaped or not
+            finite (naming the file and the entry).
+
+    Examples:
+        >>> import tempfile
+        >>> text = ("%YAML:1.0\\n---\\nR: !!opencv-matrix\\n   rows: 3\\n   cols: 3\\n   dt: d\\n"
+        ...         "   data: [ 1., 0., 0., 0., 1., 0., 0., 0., 1. ]\\nT: !!opencv-matrix\\n   rows: 3\\n"
+        ...         "   cols: 1\\n   dt: d\\n   data: [ -4.14, -0.02, 0. ]\\n")
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     _ = (Path(tmp) / "c.yaml").write_text(text)
+        ...     calibration = read_scared_calibration(Path(tmp) / "c.yaml")
+        >>> calibration["T"].tolist(), sorted(calibration)
+        ([-4.14, -0.02, 0.0], ['R', 'T'])
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{str(path)!r}: stereo calibration not found (SCARED's {CALIBRATION_FILE})")
+    try:
+        storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
+    except cv2.error as err:
+        raise ValueError(f"{str(path)!r}: not an OpenCV YAML calibration ({str(err).strip()})") from None
+    try:
+        if not storage.isOpened():
+            raise ValueError(f"{str(path)!r}: not an OpenCV YAML calibration")
+        entries: dict[str, np.ndarray] = {}
+        for name, shape in (("R", (3, 3)), ("T", (3,)), ("M1", (3, 3)), ("M2", (3, 3)), ("D1", None), ("D2", None)):
+            node = storage.getNode(name)
+            matrix = None if node.empty() else node.mat()
+            if matrix is None:
+                if name in ("R", "T"):
+                    raise ValueError(f"{str(path)!r}: expected a {name} matrix (left-to-right {name}), found none")
+                continue
+            value = np.asarray(matrix, dtype=np.float64)
+            value = value.reshape(-1) if shape is None or shape == (3,) else value
+            if (shape is not None and value.shape != shape) or not np.isfinite(value).all():
+                raise ValueError(f"{str(path)!r}: {name} must be a finite {shape} matrix, got {value.tolist()}")
+            entries[name] = value
+    finally:
+        storage.release()
+    return entries
+
+
+def stereo_rectified_issue(calibration: dict[str, np.ndarray]) -> str | None:
+    """Why `calibration` does not look rectified (``R`` far from I, ``M1`` != ``M2``), or None.
+
+    Examples:
+        >>> K = np.diag([1000.0, 1000.0, 1.0]); right = K.copy(); right[0, 2] = 91.0
+        >>> stereo_rectified_issue({"R": np.eye(3), "T": np.zeros(3), "M1": K, "M2": right})
+        'M1 and M2 differ by up to 91.0 px'
+    """
+    issues = []
+    angle = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(calibration["R"])) - 1.0) / 2.0))))
+    if angle > 0.1:
+        issues.append(f"R rotates {angle:.2f} degrees")
+    if "M1" in calibration and "M2" in calibration:
+        gap = float(np.abs(calibration["M1"] - calibration["M2"]).max())
+        if gap > 1.0:
+            issues.append(f"M1 and M2 differ by up to {gap:.1f} px")
+    return "; ".join(issues) or None
 
 
 def read_scared_depth(path: str | os.PathLike, *, view: str = "left", doubled: bool = True) -> np.ndarray:
@@ -169,6 +266,8 @@ class SCAREDDataset(FrameSequenceDataset):
         K_norm: normalised `(3, 3)` intrinsics; default :data:`SCARED_K_NORM`.
         load_depth: read ground truth (off by default: AF-SfMLearner trains without it).
         load_pose: read ``T_cam_from_world`` from ``frame_data`` (off by default).
+        stereo: also read the other view (frame id ``"s"``) and ``stereo_T`` from the keyframe's
+            calibration (module docs); SCARED's ``T`` is in mm, like its depth.
         pose_reading: how ``camera-pose`` gives ``T_cam_from_world``: ``"as_stored"`` (it is
             `T_cam_from_keyframe`, AF-SfMLearner's reading), ``"inverted"`` (it is `T_keyframe_from_cam`,
             EndoDAC's) or ``"auto"`` (default): the first time a pose of a keyframe folder is read, its
@@ -196,6 +295,7 @@ class SCAREDDataset(FrameSequenceDataset):
 
     has_depth = True
     has_pose = True
+    has_stereo = True
 
     def __init__(
         self,
@@ -225,6 +325,7 @@ class SCAREDDataset(FrameSequenceDataset):
             raise ValueError(f"K_norm: expected shape (3, 3), got {self.K_norm_stored.shape}")
         self.pose_reading = choose(pose_reading, {name: name for name in POSE_READINGS}, "pose_reading")
         self._folder_readings: dict[str, str] = {}  # each folder's reading, filled lazily (checked for "auto")
+        self._calibrations: dict[str, np.ndarray] = {}  # each folder's T_right_from_left, read once
         super().__init__(root, split, load_depth=load_depth, load_pose=load_pose, transform=transform, **kwargs)
 
     def _data_folder(self, line: SplitLine) -> Path:
@@ -246,6 +347,37 @@ class SCAREDDataset(FrameSequenceDataset):
             )
         side = "left" if line.side == "l" else "right"
         return self._data_folder(line) / side / f"frame_data{index:06d}{self.img_ext}"
+
+    def stereo_image_path(self, line: SplitLine) -> Path:
+        """The other view's frame of the target: ``image_03`` for a left line, ``image_02`` for a right one."""
+        return self.image_path(dataclasses.replace(line, side="r" if line.side == "l" else "l"), 0)
+
+    def calibration_path(self, line: SplitLine) -> Path:
+        """The keyframe's ``endoscope_calibration.yaml``."""
+        folder = self._data_folder(line)
+        return (folder if self.layout == "af" else folder.parent) / CALIBRATION_FILE
+
+    def stereo_files(self, line: SplitLine) -> list[Path]:
+        return [self.calibration_path(line)]
+
+    def stereo_transform(self, line: SplitLine) -> np.ndarray:
+        """`T_src_from_tgt` of the other view: `[R | T]` (right from left) for a left target, else its inverse."""
+        if line.folder not in self._calibrations:
+            path = self.calibration_path(line)
+            calibration = read_scared_calibration(path)
+            issue = stereo_rectified_issue(calibration)
+            if issue is not None:
+                logger.warning(
+                    "%s: the calibration does not look rectified (%s); the stereo warp treats the views as "
+                    "rectified with one K: rectify the frames (cv2.stereoRectify) and write their calibration",
+                    path,
+                    issue,
+                )
+            right_from_left = np.eye(4)
+            right_from_left[:3, :3], right_from_left[:3, 3] = calibration["R"], calibration["T"]
+            self._calibrations[line.folder] = right_from_left
+        right_from_left = self._calibrations[line.folder]
+        return right_from_left if line.side == "l" else np.linalg.inv(right_from_left)
 
     def _gt_folder(self, line: SplitLine, kind: str) -> Path:
         if self.layout == "af":

@@ -13,12 +13,20 @@ when the line is parsed. (A symbolic link inside the root is followed; the check
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["SplitLine", "check_relative_folder", "parse_split_lines", "read_split_file"]
+__all__ = [
+    "SplitLine",
+    "check_relative_folder",
+    "describe_missing",
+    "naming_line",
+    "parse_split_lines",
+    "read_split_file",
+]
 
 _SIDES = ("l", "r")
 
@@ -157,3 +165,24 @@ def read_split_file(path: str | os.PathLike) -> list[SplitLine]:
         raise FileNotFoundError(f"split file {str(path)!r} does not exist")
     text = path.read_text(encoding="utf-8")
     return parse_split_lines(text.splitlines(), source=str(path))
+
+
+@contextlib.contextmanager
+def naming_line(line: SplitLine) -> Iterator[None]:
+    """Re-raise file and value errors with the split line appended to the message."""
+    try:
+        yield
+    except FileNotFoundError as err:
+        raise FileNotFoundError(f"{err} [split line {line.describe()}]") from err
+    except ValueError as err:
+        raise ValueError(f"{err} [split line {line.describe()}]") from err
+
+
+def describe_missing(path: Path) -> str:
+    """ "file ... not found", naming the deepest folder on its way that exists and what it lacks."""
+    folder = path.parent
+    while folder != folder.parent and not folder.exists():
+        folder = folder.parent
+    if folder == path.parent:
+        return f"file {str(path)!r} not found"
+    return f"file {str(path)!r} not found ({str(folder)!r} has no {path.relative_to(folder).parts[0]!r})"

@@ -15,8 +15,9 @@ moves them to the device and builds what the recipes read (`selfsup_depth.recipe
    ``color`` (and ``color_aug``), K of every scale (:func:`selfsup_depth.augment.hflip_with_intrinsics`:
    `cx -> W_s - 1 - cx` with the integer pixel centres of :mod:`selfsup_depth.geometry`), ``K_norm``,
    ``depth_gt``, ``depth_mask`` and ``image_mask`` (mirrored columns), and the poses
-   ``T_src_from_tgt`` and ``T_cam_from_world``, conjugated by `F = diag(-1, 1, 1, 1)`: the flipped
-   frames are what mirrored cameras see in a mirrored scene, so `T' = F T F`.
+   ``T_src_from_tgt``, ``T_cam_from_world`` and ``stereo_T``, conjugated by `F = diag(-1, 1, 1, 1)`:
+   the flipped frames are what mirrored cameras see in a mirrored scene, so `T' = F T F`. For a
+   rectified ``stereo_T`` (translation along x) that is Monodepth2's sign change of the baseline.
 3. With ``augment=True``, ``color_aug``: the colour jitter of the samples whose draw says so (the
    functional core of :func:`selfsup_depth.augment.color_jitter`: brightness, contrast, saturation,
    hue in that order, each clamped to [0, 1]), one draw per sample applied to all its frames and
@@ -125,8 +126,9 @@ def _flip(batch: dict[str, Any], flags: torch.Tensor) -> None:
             batch[key] = torch.where(flags.view(-1, 1, 1, 1), batch[key].flip(-1), batch[key])
     if "T_src_from_tgt" in batch:
         batch["T_src_from_tgt"] = {f: _mirror_pose(T, flags) for f, T in batch["T_src_from_tgt"].items()}
-    if "T_cam_from_world" in batch:
-        batch["T_cam_from_world"] = _mirror_pose(batch["T_cam_from_world"], flags)
+    for key in ("T_cam_from_world", "stereo_T"):
+        if key in batch:
+            batch[key] = _mirror_pose(batch[key], flags)
 
 
 def _jitter_pyramids(pyramid: dict[int, dict[int, torch.Tensor]], draws: torch.Tensor) -> dict:

@@ -40,6 +40,7 @@ from torch import nn
 
 from selfsup_depth._checks import check_choice
 from selfsup_depth.augment import OcclusionMask
+from selfsup_depth.data.samples import FrameId
 from selfsup_depth.losses import semantic_consistency
 from selfsup_depth.losses.depth import NORMALISATIONS, masked_depth_l1
 from selfsup_depth.networks import VGGFeatures, load_pretrained
@@ -292,7 +293,7 @@ class MaskAugmentation(AddOn):
         return out
 
     @torch.no_grad()
-    def source_depths(self, recipe: DepthPoseRecipe, batch: dict[str, Any]) -> dict[int, dict[int, torch.Tensor]]:
+    def source_depths(self, recipe: DepthPoseRecipe, batch: dict[str, Any]) -> dict[FrameId, dict[int, torch.Tensor]]:
         """DepthNet's full-resolution depth `{f: {s: (B, 1, H, W)}}` in mm of every source (augmented) frame.
 
         Predicted without gradient, with the networks in the phase's mode, one pass per source (used
@@ -311,7 +312,7 @@ class MaskAugmentation(AddOn):
         r"""Eq. 2 at `scale` against each source's depth moved into the target view (\(D'_s\)), mean over sources."""
         keep = self._keep_mask(recipe, batch, outputs)
 
-        def per_source(f: int) -> torch.Tensor:
+        def per_source(f: FrameId) -> torch.Tensor:
             return masked_depth_l1(
                 outputs["masked_depth"][scale],
                 outputs["depth"][scale],  # locates the correspondences; detached there
@@ -396,10 +397,10 @@ class SemanticConsistency(AddOn):
         return {"vgg"}
 
     @torch.no_grad()
-    def pseudo_labels(self, recipe: DepthPoseRecipe, batch: dict[str, Any]) -> dict[int, torch.Tensor]:
+    def pseudo_labels(self, recipe: DepthPoseRecipe, batch: dict[str, Any]) -> dict[FrameId, torch.Tensor]:
         """Segmentations `{frame_id: (B, K, H, W)}` of the target and sources, from one joint NMF."""
         cfg = self.config
-        frame_ids = [0, *recipe.source_ids()]
+        frame_ids: list[FrameId] = [0, *recipe.source_ids()]
         images = torch.stack([batch["color"][f][0] for f in frame_ids], dim=1)  # (B, N, 3, H, W)
         B, N, _, H, W = images.shape
         flat = images.flatten(0, 1)

@@ -38,6 +38,7 @@ import torch
 from torch import nn
 
 from selfsup_depth._checks import check_choice
+from selfsup_depth.data.samples import FrameId
 from selfsup_depth.losses import (
     appearance_flow_constraint,
     appearance_flow_smoothness,
@@ -259,7 +260,7 @@ class AFSfMLearner(DepthPoseRecipe):
                 errors = torch.stack([pe(outputs["registered"][f][s], target) for f in sources])
                 return self.pixel_mean(errors.min(dim=0).values, batch)
 
-            def occlusion(f: int) -> torch.Tensor:
+            def occlusion(f: FrameId) -> torch.Tensor:
                 inside = outputs.get("registered_in_image", {}).get(f)
                 return outputs["occlusion"][f] if inside is None else outputs["occlusion"][f] * inside[s]
 

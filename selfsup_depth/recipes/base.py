@@ -78,13 +78,21 @@ def initial_weights_skipped() -> bool:
 
 @dataclasses.dataclass
 class RecipeConfig:
-    """Settings every recipe has. Subclasses add their own fields with published defaults."""
+    """Settings every recipe has. Subclasses add their own fields with published defaults.
+
+    ``frame_ids``: the temporal frames of a sample (0 the target; Monodepth2's default ``[0, -1, 1]``).
+    ``use_stereo``: Monodepth2's ``--use_stereo`` (default off): the other stereo camera's frame
+    joins the sources as frame id ``"s"``, warped with the data's ``stereo_T`` instead of a predicted
+    pose; with ``frame_ids=(0,)`` (Monodepth2's S) no pose network is trained, with ``(0, -1, 1)``
+    (MS) both. See the stereo guide.
+    """
 
     height: int = 256
     width: int = 320
     min_depth: float = 0.1
     max_depth: float = 150.0
     frame_ids: tuple[int, ...] = (0, -1, 1)
+    use_stereo: bool = False
     scales: tuple[int, ...] = (0, 1, 2, 3)
     batch_size: int = 12
     epochs: int = 20

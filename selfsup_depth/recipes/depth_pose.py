@@ -8,6 +8,12 @@ intrinsics given or learned by the pose network); predicts the target's multi-sc
 poses of the sources; and warps every source into the target with every scale's depth. Subclasses
 implement `predict_pose` (the pose network's input order) and the losses.
 
+**Stereo.** With ``use_stereo`` the sources are the temporal ones (``frame_ids`` without 0) and the
+other stereo camera's frame ``"s"``, whose ``T_src_from_tgt`` is the batch's ``stereo_T`` (the
+calibration, translation in mm) rather than a prediction, as Monodepth2 does. Every term that runs
+over the sources (reprojection, auto-masking, AF-SfMLearner's flow terms, M-DASS' Eq. 2 and Eq. 5)
+then takes it as one more source. A known baseline in mm fixes the scale, so the depth is metric.
+
 **Image mask.** A batch may carry ``batch["mask"]`` `(B, 1, H, W)`: 1 inside the endoscope's
 image, 0 on its black border. Where it does, the recipe handles it here, once for every recipe and
 add-on: before the forward pass and the losses, every image of ``batch["color"]`` and
@@ -30,6 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from selfsup_depth.data.samples import STEREO_ID, FrameId
 from selfsup_depth.losses import edge_aware_smoothness, flow_smoothness, masked_mean
 from selfsup_depth.losses._common import diff_x, diff_y
 from selfsup_depth.networks import PoseNet, disp_to_depth, intrinsics_matrix, load_pretrained
@@ -226,6 +233,19 @@ class DepthPoseRecipe(Recipe):
     config: DepthPoseConfig
 
     def __init__(self, config: DepthPoseConfig) -> None:
+        if not isinstance(config.use_stereo, bool):
+            raise TypeError(f"use_stereo: expected a bool, got {type(config.use_stereo).__name__}")
+        temporal = [f for f in config.frame_ids if f != 0]
+        if not temporal and not config.use_stereo:
+            raise ValueError(
+                f"frame_ids: {tuple(config.frame_ids)} leaves no source frame to warp; add neighbours "
+                "(Monodepth2's [0, -1, 1]) or set use_stereo=true with stereo data (Monodepth2's S)"
+            )
+        if not temporal and config.intrinsics == "learn":
+            raise ValueError(
+                "intrinsics: 'learn' predicts K with the pose network, which frame_ids=[0] (stereo only) "
+                "does not train; use the data's K (intrinsics=given) or add temporal frames"
+            )
         super().__init__(config)
         self.register_forward_pre_hook(_mask_batch_hook, with_kwargs=True)
 
@@ -312,8 +332,10 @@ class DepthPoseRecipe(Recipe):
         return list(self.networks.keys())
 
     def frozen_networks(self) -> set[str]:
-        """Networks no phase trains: the add-ons' frozen feature extractors."""
-        return set().union(*(addon.frozen_networks() for addon in self.addons))
+        """Networks no phase trains: the add-ons' frozen feature extractors, and the pose network when
+        no temporal frame needs it (stereo only, Monodepth2's ``use_pose_net = False``)."""
+        unused = set() if self.uses_pose_network else {"pose"}
+        return unused.union(*(addon.frozen_networks() for addon in self.addons))
 
     def phase_parameters(self, phase: str) -> list[nn.Parameter]:
         """The trainable parameters of the phase's networks (a network's `trainable_parameters` when it has them:
@@ -342,9 +364,34 @@ class DepthPoseRecipe(Recipe):
 
     # -- depth, pose and view synthesis ----------------------------------------------------------------
 
-    def source_ids(self) -> list[int]:
-        """The source frame ids (every frame id but the target's 0)."""
+    def temporal_source_ids(self) -> list[int]:
+        """The temporal sources, whose poses the pose network predicts (every frame id but the target's 0)."""
         return [f for f in self.config.frame_ids if f != 0]
+
+    def source_ids(self) -> list[FrameId]:
+        """Every source the losses warp: the temporal ones, then ``"s"`` with ``use_stereo``."""
+        return [*self.temporal_source_ids(), *([STEREO_ID] if self.config.use_stereo else [])]
+
+    @property
+    def uses_pose_network(self) -> bool:
+        """Whether training runs the pose network (some temporal source; not in Monodepth2's stereo-only S)."""
+        return bool(self.temporal_source_ids())
+
+    def stereo_pose(self, batch: dict[str, Any]) -> torch.Tensor:
+        """The batch's ``stereo_T`` `(B, 4, 4)`: the ``T_src_from_tgt`` of the stereo source ``"s"``.
+
+        Raises:
+            ValueError: the batch has no ``stereo_T`` or no ``"s"`` frames (data without a second camera).
+        """
+        stereo_T = batch.get("stereo_T")
+        if stereo_T is None or STEREO_ID not in batch.get("color", {}):
+            frames = sorted(map(str, batch.get("color", {})))
+            raise ValueError(
+                "use_stereo: expected a batch with the stereo frame color['s'] and its 'stereo_T', got "
+                f"frames {frames} and {'a' if stereo_T is not None else 'no'} stereo_T (stereo data: a "
+                "SCARED-layout folder with image_03 and endoscope_calibration.yaml)"
+            )
+        return stereo_T
 
     def predict_disparities(self, image: torch.Tensor) -> dict[int, torch.Tensor]:
         """Sigmoid disparities per scale `{s: (B, 1, H/2^s, W/2^s)}` of images `(B, 3, H, W)`."""
@@ -391,6 +438,11 @@ class DepthPoseRecipe(Recipe):
         raise NotImplementedError
 
     def predict_pose(self, batch: dict[str, Any], frame_id: int) -> torch.Tensor:
+        if not self.uses_pose_network:
+            raise ValueError(
+                "predict_pose: this model trained from stereo pairs only (use_stereo with frame_ids=[0], "
+                "Monodepth2's S): its pose network was never trained"
+            )
         return self.pose_outputs(batch, frame_id)["T_src_from_tgt"]
 
     def camera_K(self, batch: dict[str, Any], outputs: dict[str, Any]) -> torch.Tensor:
@@ -408,22 +460,22 @@ class DepthPoseRecipe(Recipe):
         if self.config.intrinsics != "learn":
             raise ValueError("intrinsics: expected 'learn' to predict the intrinsics, got 'given'")
         target = batch["color_aug"][0][0]
-        params = torch.stack([self.pose_outputs(batch, f)["intrinsics"] for f in self.source_ids()]).mean(0)
+        params = torch.stack([self.pose_outputs(batch, f)["intrinsics"] for f in self.temporal_source_ids()]).mean(0)
         return intrinsics_matrix(params, *_spatial_size(target))
 
     def warp_sources(
         self,
         batch: dict[str, Any],
         depths: dict[int, torch.Tensor],
-        poses: dict[int, torch.Tensor],
+        poses: dict[FrameId, torch.Tensor],
         K: torch.Tensor | None = None,
     ) -> dict[str, dict]:
         """Warp every source into the target with every scale's depth: `{"warped"|"valid": {s: {f: ...}}}`.
 
         `K`: the pixel intrinsics (default: the batch's full-resolution ``K``).
         """
-        warped: dict[int, dict[int, torch.Tensor]] = {}
-        valid: dict[int, dict[int, torch.Tensor]] = {}
+        warped: dict[int, dict[FrameId, torch.Tensor]] = {}
+        valid: dict[int, dict[FrameId, torch.Tensor]] = {}
         K = batch["K"][0] if K is None else K
         for s, depth in depths.items():
             warped[s], valid[s] = {}, {}
@@ -445,8 +497,10 @@ class DepthPoseRecipe(Recipe):
         target = batch["color_aug"][0][0]
         disps = self.target_disparities(batch, out)
         depths = self.full_resolution_depths(disps, tuple(target.shape[-2:]))
-        pose_out = {f: self.pose_outputs(batch, f) for f in self.source_ids()}
-        poses = {f: o["T_src_from_tgt"] for f, o in pose_out.items()}
+        pose_out = {f: self.pose_outputs(batch, f) for f in self.temporal_source_ids()}
+        poses: dict[FrameId, torch.Tensor] = {f: o["T_src_from_tgt"] for f, o in pose_out.items()}
+        if self.config.use_stereo:
+            poses[STEREO_ID] = self.stereo_pose(batch).to(target.dtype)
         if self.config.intrinsics == "learn":
             out["intrinsics"] = torch.stack([o["intrinsics"] for o in pose_out.values()]).mean(0)
             out["K"] = intrinsics_matrix(out["intrinsics"], *_spatial_size(target))

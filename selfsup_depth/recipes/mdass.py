@@ -41,6 +41,7 @@ from typing import Any, ClassVar
 
 import torch
 
+from selfsup_depth.data.samples import FrameId
 from selfsup_depth.recipes.addons import (
     MaskAugmentation,
     MaskAugmentationConfig,
@@ -99,7 +100,7 @@ class MDASS(AFSfMLearner):
             raise AttributeError("clusterer: the semantic add-on is off (use_semantic=False)")
         return semantic.clusterer
 
-    def semantic_pseudo_labels(self, batch: dict[str, Any]) -> dict[int, torch.Tensor]:
+    def semantic_pseudo_labels(self, batch: dict[str, Any]) -> dict[FrameId, torch.Tensor]:
         """Segmentations `{frame_id: (B, K, H, W)}` of the target and sources (`SemanticConsistency.pseudo_labels`)."""
         semantic = self.addon(SemanticConsistency.name)
         if not isinstance(semantic, SemanticConsistency):

@@ -118,16 +118,39 @@ class LumenScene:
             self._tables = {(key[0], "cpu"): cpu, key: cpu.to(device)}
         return self._tables[key]
 
+    def stereo_poses(self, baseline_mm: float) -> torch.Tensor:
+        """`T_cam_from_world` `(num_frames, 4, 4)` float64 of the right camera of a rectified stereo pair.
+
+        The right camera has the left (the trajectory's) camera's orientation and sits `baseline_mm`
+        along its +x axis: ``X_right = X_left + (-baseline_mm, 0, 0)``, SCARED's ``T`` convention.
+
+        Raises:
+            ValueError: `baseline_mm` is not a positive finite number.
+        """
+        if isinstance(baseline_mm, bool) or not isinstance(baseline_mm, (int, float)) or not 0 < baseline_mm < math.inf:
+            raise ValueError(f"baseline_mm: expected a positive number of mm, got {baseline_mm!r}")
+        right_from_left = torch.eye(4, dtype=torch.float64)
+        right_from_left[0, 3] = -float(baseline_mm)
+        return right_from_left @ self.T_cam_from_world
+
     def render(
-        self, frame: int, height: int, width: int, device: torch.device | str = "cpu"
+        self,
+        frame: int,
+        height: int,
+        width: int,
+        device: torch.device | str = "cpu",
+        *,
+        baseline_mm: float | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Render one frame.
+        """Render one frame (the left camera's, or with `baseline_mm` the right camera's).
 
         Args:
             frame: frame index in `[0, num_frames)`.
             height: image height in pixels (>= 8).
             width: image width in pixels (>= 8).
             device: where to compute.
+            baseline_mm: render the right camera of a rectified pair this far along +x
+                (:meth:`stereo_poses`), with the same K, light at its own centre and its own noise.
 
         Returns:
             `(image, depth)`: image `(3, H, W)` float32 in [0, 1] and z-depth `(1, H, W)` float32, mm.
@@ -142,8 +165,9 @@ class LumenScene:
             raise ValueError(f"frame: expected an index < num_frames = {self.num_frames}, got {frame}")
         height, width = check_size((height, width), "height, width")
         device = torch.device(device)
+        T_cam_from_world = self.T_cam_from_world if baseline_mm is None else self.stereo_poses(baseline_mm)
         with torch.no_grad():  # not inference_mode: the outputs may feed a network being trained
-            return _render(self, frame, height, width, device)
+            return _render(self, frame, height, width, device, T_cam_from_world[frame], right=baseline_mm is not None)
 
 
 @lru_cache(maxsize=8)
@@ -199,13 +223,21 @@ def camera_rays(height: int, width: int, K: tuple[float, ...], device: torch.dev
     return (*(x.to(device=device, dtype=torch.float32).contiguous() for x in tensors), levels, parent.to(device))
 
 
-def _render(scene: LumenScene, frame: int, height: int, width: int, device: torch.device):
+def _render(
+    scene: LumenScene,
+    frame: int,
+    height: int,
+    width: int,
+    device: torch.device,
+    T_cam_from_world: torch.Tensor,
+    right: bool = False,
+):
     cfg = scene.config
     K = scene.intrinsics(height, width)
     unit_rays, z_per_length, radius2, cone_levels, cone_of_ray = camera_rays(
         height, width, tuple(K.flatten().tolist()), device
     )
-    T_world_from_cam = invert_transform(scene.T_cam_from_world[frame : frame + 1])[0]
+    T_world_from_cam = invert_transform(T_cam_from_world[None])[0]
     R = T_world_from_cam[:3, :3].to(device=device, dtype=torch.float32)
     origin = T_world_from_cam[:3, 3].to(device=device, dtype=torch.float32)
     directions = (R @ unit_rays).T.contiguous()  # (n, 3) unit, world frame
@@ -234,7 +266,7 @@ def _render(scene: LumenScene, frame: int, height: int, width: int, device: torc
         # Exposure curve 1 - exp(-x), then a display gamma.
         image = torch.exp(torch.log((1.0 - torch.exp(-radiance)).clamp_min_(1e-6)) * (1.0 / _GAMMA))
     if cfg.noise_std > 0:
-        gen = torch.Generator().manual_seed(derive_seed(scene.seed, frame))
+        gen = torch.Generator().manual_seed(derive_seed(scene.seed, frame, *((1,) if right else ())))
         image = image + cfg.noise_std * torch.randn(image.shape, generator=gen).to(device)
     image = image.clamp(0.0, 1.0).reshape(3, height, width)
     logger.debug("frame %d: residual |f| max %.2e mm", frame, float(f.abs().max()))

@@ -17,18 +17,24 @@ root/
 - **Index offset.** Image `%010d.png` of frame `k` (1-based) goes with `scene_points%06d.tiff` and
   `frame_data%06d.json` of index `k - 1`, exactly as in the AF layout.
 - **Scene points.** A float32 3-channel TIFF of shape `(2H, W, 3)`: rows `0..H-1` hold the left
-  view's points `(X, Y, Z)` in mm in the left camera frame; rows `H..2H-1` stand for the right view
-  of the stereo release and are zeros (unknown, the convention of SCARED's interpolated sequences),
-  since there is no right camera. The channels are X, Y, Z **in file order**: OpenCV swaps the first
-  and third channels on write and on read, so the array is handed to `cv2.imwrite` as (Z, Y, X) and
-  `cv2.imread(path, cv2.IMREAD_UNCHANGED)` (or flag 3) returns (Z, Y, X) again, `[:, :, 0]` being Z
-  as in AF-SfMLearner's `export_gt_depth.py`, while `tifffile` returns (X, Y, Z).
+  view's points `(X, Y, Z)` in mm in the left camera frame; rows `H..2H-1` hold the right view's
+  in the right camera frame with a stereo camera, and are zeros (unknown, the convention of
+  SCARED's interpolated sequences) without one. The channels are X, Y, Z **in file order**: OpenCV
+  swaps the first and third channels on write and on read, so the array is handed to `cv2.imwrite`
+  as (Z, Y, X) and `cv2.imread(path, cv2.IMREAD_UNCHANGED)` (or flag 3) returns (Z, Y, X) again,
+  `[:, :, 0]` being Z as in AF-SfMLearner's `export_gt_depth.py`, while `tifffile` returns (X, Y, Z).
+- **Stereo** (``stereo_baseline_mm``). A rectified right camera, `stereo_baseline_mm` along the
+  left camera's +x with its orientation and K: frames in ``image_03/data/`` (same names), its
+  exact depth in the scene points' bottom half, and the keyframe's ``endoscope_calibration.yaml``
+  (OpenCV YAML as SCARED writes it: ``M1 = M2 = K``, ``D1 = D2 = 0``, ``R = I``,
+  ``T = (-stereo_baseline_mm, 0, 0)``, so ``X_right = R X_left + T``); ``camera-calibration`` of
+  each ``frame_data`` holds the same. The right camera's noise has its own seed.
 - **Camera pose.** `camera-pose` is `T_cam_from_keyframe = T_cam_from_world[k] @
   inv(T_cam_from_world[0])` (float64, mm): it maps points of the first frame's camera (the
   keyframe) into frame `k`'s camera, as scared_toolkit applies it to the keyframe point cloud.
   So `pose[k] @ inv(pose[k-1])` (AF-SfMLearner's `export_gt_pose.py`) is `T_src_from_tgt` with
   source `k` and target `k-1`. `camera-calibration` holds `KL = KR` (pixels of the written
-  images), zero distortion and `R = I`, `T = 0`.
+  images), zero distortion and `R = I`, `T = 0` (the stereo `T` with a right camera).
 - **Splits.** Every frame with both neighbours (`2..M-1`), side `l`, tab-separated. With one
   sequence all three splits use it; with two, train uses the first and val = test the second;
   with more, test is the last sequence (the last `test_sequences`), val the one before, train the others.
@@ -54,11 +60,12 @@ import numpy as np
 import torch
 
 from selfsup_depth import __version__
+from selfsup_depth.data.scared import CALIBRATION_FILE
 from selfsup_depth.data.synthetic.config import LumenConfig, check_config, check_int, check_size
 from selfsup_depth.data.synthetic.render import LumenScene, derive_seed
-from selfsup_depth.geometry import invert_transform
+from selfsup_depth.geometry import invert_transform, normalized_to_pixel_intrinsics
 
-__all__ = ["scared_camera_pose", "scene_points", "write_scared"]
+__all__ = ["SCARED_BASELINE_MM", "calibration_yaml", "scared_camera_pose", "scene_points", "write_scared"]
 
 logger = logging.getLogger(__name__)
 
@@ -84,13 +91,32 @@ def scared_camera_pose(T_cam_from_world: torch.Tensor) -> torch.Tensor:
     return poses
 
 
-def scene_points(depth: torch.Tensor, K: torch.Tensor) -> np.ndarray:
-    """The SCARED scene-points image of one frame: `(2H, W, 3)` float32 X, Y, Z in mm (left camera),
-    the left view on top, zeros (unknown) below.
+SCARED_BASELINE_MM = 4.14339018
+"""SCARED's stereo baseline, mm: ``-T[0]`` of dataset 1's ``endoscope_calibration.yaml`` (T = (-4.14339018,
+-0.0238197, -0.0019069) mm); the default of ``selfsup-depth render --stereo``."""
+
+
+def _points(depth: torch.Tensor, K: torch.Tensor) -> np.ndarray:
+    """`(H, W, 3)` float32 X, Y, Z in mm of a z-depth `(1, H, W)` seen with pixel K `(3, 3)`."""
+    _, height, width = depth.shape
+    z = depth[0].double().cpu().numpy()
+    Kd = K.double().cpu().numpy()
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    points = np.zeros((height, width, 3), np.float32)
+    points[:, :, 0] = (u - Kd[0, 2]) / Kd[0, 0] * z
+    points[:, :, 1] = (v - Kd[1, 2]) / Kd[1, 1] * z
+    points[:, :, 2] = depth[0].float().cpu().numpy()  # exactly the rendered float32 depth
+    return points
+
+
+def scene_points(depth: torch.Tensor, K: torch.Tensor, right_depth: torch.Tensor | None = None) -> np.ndarray:
+    """The SCARED scene-points image of one frame: `(2H, W, 3)` float32 X, Y, Z in mm, the left view
+    on top (left camera frame), the right view below (right camera frame; zeros, unknown, without one).
 
     Args:
         depth: z-depth `(1, H, W)`, mm.
-        K: pixel intrinsics `(3, 3)`.
+        K: pixel intrinsics `(3, 3)` (of both cameras).
+        right_depth: the right camera's z-depth `(1, H, W)`, mm, or None.
 
     Examples:
         >>> K = torch.tensor([[2.0, 0.0, 1.0], [0.0, 2.0, 1.0], [0.0, 0.0, 1.0]])
@@ -98,15 +124,33 @@ def scene_points(depth: torch.Tensor, K: torch.Tensor) -> np.ndarray:
         >>> points.shape, points[0, 0].tolist(), points[2:].max().item()
         ((4, 3, 3), [-2.0, -2.0, 4.0], 0.0)
     """
-    _, height, width = depth.shape
-    z = depth[0].double().cpu().numpy()
-    Kd = K.double().cpu().numpy()
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    points = np.zeros((2 * height, width, 3), np.float32)
-    points[:height, :, 0] = (u - Kd[0, 2]) / Kd[0, 0] * z
-    points[:height, :, 1] = (v - Kd[1, 2]) / Kd[1, 1] * z
-    points[:height, :, 2] = depth[0].float().cpu().numpy()  # exactly the rendered float32 depth
+    height = depth.shape[1]
+    points = np.zeros((2 * height, depth.shape[2], 3), np.float32)
+    points[:height] = _points(depth, K)
+    if right_depth is not None:
+        points[height:] = _points(right_depth, K)
     return points
+
+
+def calibration_yaml(K: torch.Tensor, baseline_mm: float) -> str:
+    """SCARED's ``endoscope_calibration.yaml`` of a rectified pair: `M1 = M2 = K`, no distortion,
+    `R = I`, `T = (-baseline_mm, 0, 0)` mm (OpenCV FileStorage YAML, as SCARED's files are).
+
+    Examples:
+        >>> text = calibration_yaml(torch.eye(3), 4.0)
+        >>> text.splitlines()[0], "data: [ -4.0, 0.0, 0.0 ]" in text
+        ('%YAML:1.0', True)
+    """
+
+    def matrix(name: str, values: np.ndarray) -> str:
+        rows, cols = values.shape
+        data = ", ".join(repr(float(v)) for v in values.reshape(-1))
+        return f"{name}: !!opencv-matrix\n   rows: {rows}\n   cols: {cols}\n   dt: d\n   data: [ {data} ]\n"
+
+    Kd = K.double().cpu().numpy()
+    T = np.array([[-float(baseline_mm)], [0.0], [0.0]])
+    parts = [("M1", Kd), ("D1", np.zeros((1, 5))), ("M2", Kd), ("D2", np.zeros((1, 5))), ("R", np.eye(3)), ("T", T)]
+    return "%YAML:1.0\n---\n" + "".join(matrix(name, values) for name, values in parts)
 
 
 def _split_lines(num_sequences: int, num_frames: int, test_sequences: int = 1) -> dict[str, list[str]]:
@@ -124,12 +168,26 @@ def _split_lines(num_sequences: int, num_frames: int, test_sequences: int = 1) -
     }
 
 
-def _write_frame(data: Path, frame: int, image: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, pose) -> None:
+def _write_image(path: Path, image: torch.Tensor) -> None:
     rgb = (image.clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).cpu().numpy()
-    path = data / f"{frame + 1:010d}.png"
     if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[:, :, ::-1])):
         raise OSError(f"could not write {path}")
-    points = scene_points(depth, K)
+
+
+def _write_frame(
+    data: Path,
+    frame: int,
+    image: torch.Tensor,
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    pose,
+    right: tuple[torch.Tensor, torch.Tensor, float] | None = None,
+) -> None:
+    """Write frame `frame` of the left camera (and with `right` = (image, depth, baseline) the right's)."""
+    _write_image(data / f"{frame + 1:010d}.png", image)
+    if right is not None:
+        _write_image(data.parent.parent / "image_03" / "data" / f"{frame + 1:010d}.png", right[0])
+    points = scene_points(depth, K, None if right is None else right[1])
     path = data / "groundtruth" / f"scene_points{frame:06d}.tiff"
     # OpenCV writes channel 2 first: hand it (Z, Y, X) so that the file holds X, Y, Z.
     if not cv2.imwrite(str(path), np.ascontiguousarray(points[:, :, ::-1])):
@@ -139,7 +197,7 @@ def _write_frame(data: Path, frame: int, image: torch.Tensor, depth: torch.Tenso
         "camera-pose": pose.tolist(),
         "camera-calibration": {
             "KL": K_list, "KR": K_list, "DL": [0.0] * 5, "DR": [0.0] * 5,
-            "R": np.eye(3).tolist(), "T": [0.0, 0.0, 0.0],
+            "R": np.eye(3).tolist(), "T": [0.0 if right is None else -right[2], 0.0, 0.0],
         },
     }  # fmt: skip
     (data / "frame_data" / f"frame_data{frame:06d}.json").write_text(json.dumps(record))
@@ -153,29 +211,43 @@ def _init_worker() -> None:
 
 
 def _render_and_write(
-    data: Path, scene: LumenScene, size: tuple[int, int], frames: range, after_frame: Callable[[], None] | None = None
+    data: Path,
+    scene: LumenScene,
+    size: tuple[int, int],
+    frames: range,
+    after_frame: Callable[[], None] | None = None,
+    baseline_mm: float | None = None,
 ) -> int:
-    """Render `frames` of `scene` and write them under `data`, calling `after_frame()` after each;
-    returns how many were written."""
+    """Render `frames` of `scene` (with `baseline_mm`, the right camera's too) and write them under
+    `data`, calling `after_frame()` after each; returns how many were written."""
     K = scene.intrinsics(*size)
     poses = scared_camera_pose(scene.T_cam_from_world)
     for frame in frames:
         image, depth = scene.render(frame, *size)
-        _write_frame(data, frame, image, depth, K, poses[frame])
+        right = None
+        if baseline_mm is not None:
+            right = (*scene.render(frame, *size, baseline_mm=baseline_mm), baseline_mm)
+        _write_frame(data, frame, image, depth, K, poses[frame], right)
         if after_frame is not None:
             after_frame()
     return len(frames)
 
 
 def _worker_job(
-    data: Path, num_frames: int, scene_seed: int, config: LumenConfig, size: tuple[int, int], frames: range
+    data: Path,
+    num_frames: int,
+    scene_seed: int,
+    config: LumenConfig,
+    size: tuple[int, int],
+    frames: range,
+    baseline_mm: float | None = None,
 ) -> int:
     """A pool worker's job: the frames of one scene, built once per worker and kept for its next chunk."""
     key = (num_frames, scene_seed, repr(config))
     if key not in _worker_scenes:
         _worker_scenes.clear()
         _worker_scenes[key] = LumenScene(num_frames, scene_seed, config)
-    return _render_and_write(data, _worker_scenes[key], size, frames)
+    return _render_and_write(data, _worker_scenes[key], size, frames, baseline_mm=baseline_mm)
 
 
 def _run_in_pool(jobs: list[tuple], workers: int, progress, total: int) -> int:
@@ -214,6 +286,7 @@ def write_scared(
     progress: Callable[[int, int], None] | None = None,
     test_sequences: int = 1,
     workers: int = 1,
+    stereo_baseline_mm: float | None = None,
 ) -> Path:
     """Render `num_sequences` synthetic sequences and write them in the SCARED AF layout at `root`.
 
@@ -235,6 +308,8 @@ def write_scared(
         workers: processes that render at once, one torch thread each (>= 1). With 1 the frames
             are rendered here with the current thread setting. The files are the same either way;
             more workers pay off only on otherwise unused cores.
+        stereo_baseline_mm: also render a rectified right camera this far along +x (module docs;
+            SCARED's is about 4.1 mm, :data:`SCARED_BASELINE_MM`); None (default): the left camera only.
 
     Returns:
         `root` as a `Path`.
@@ -264,6 +339,11 @@ def write_scared(
             f"for train and val), got {test_sequences}"
         )
     config = check_config(config)
+    if stereo_baseline_mm is not None:
+        baseline = stereo_baseline_mm
+        if isinstance(baseline, bool) or not isinstance(baseline, (int, float)) or not 0 < baseline < float("inf"):
+            raise ValueError(f"stereo_baseline_mm: expected None or a positive number of mm, got {baseline!r}")
+        stereo_baseline_mm = float(baseline)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress: expected a callable or None, got {type(progress).__name__}")
     root = Path(root)
@@ -277,14 +357,21 @@ def write_scared(
             data = tmp / f"dataset{s + 1}" / "keyframe1" / "image_02" / "data"
             (data / "groundtruth").mkdir(parents=True)
             (data / "frame_data").mkdir()
+            if stereo_baseline_mm is not None:
+                (data.parent.parent / "image_03" / "data").mkdir(parents=True)
+                K = normalized_to_pixel_intrinsics(torch.tensor(config.K_normalized), height, width)
+                (data.parent.parent / CALIBRATION_FILE).write_text(calibration_yaml(K, stereo_baseline_mm))
             if workers > 1:  # chunks of 4 frames keep both the workers and the progress bar busy
                 jobs += [(data, num_frames, derive_seed(seed, s), config, (height, width),
-                          range(start, min(start + 4, num_frames))) for start in range(0, num_frames, 4)]  # fmt: skip
+                          range(start, min(start + 4, num_frames)), stereo_baseline_mm)
+                         for start in range(0, num_frames, 4)]  # fmt: skip
                 continue
             scene = LumenScene(num_frames, derive_seed(seed, s), config)
             counter = itertools.count(done + 1)
             after_frame = None if progress is None else lambda c=counter: progress(next(c), total)
-            done += _render_and_write(data, scene, (height, width), range(num_frames), after_frame)
+            done += _render_and_write(
+                data, scene, (height, width), range(num_frames), after_frame, baseline_mm=stereo_baseline_mm
+            )
         if jobs:
             _run_in_pool(jobs, workers, progress, total)
         (tmp / "splits").mkdir()
@@ -301,7 +388,10 @@ def write_scared(
             "K_normalized": [list(row) for row in config.K_normalized],
             "depth_unit": "mm",
             "camera_pose": "T_cam_from_keyframe (keyframe = frame 1 of the sequence)",
-            "scene_points_bottom_half": "zeros (no right view)",
+            "scene_points_bottom_half": "zeros (no right view)"
+            if stereo_baseline_mm is None
+            else "the right view's points (right camera frame)",
+            "stereo_baseline_mm": stereo_baseline_mm,
             "config": dataclasses.asdict(config),
         }
         (tmp / "synthetic.json").write_text(json.dumps(info, indent=2))
