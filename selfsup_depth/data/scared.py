@@ -113,8 +113,9 @@ def read_scared_calibration(path: str | os.PathLike) -> dict[str, np.ndarray]:
         raise FileNotFoundError(f"{str(path)!r}: stereo calibration not found (SCARED's {CALIBRATION_FILE})")
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
-    except cv2.error as err:
-        raise ValueError(f"{str(path)!r}: not an OpenCV YAML calibration ({str(err).strip()})") from None
+    except (cv2.error, SystemError) as err:  # OpenCV's parser error (a SystemError from some builds)
+        reason = str(err.__cause__ or err).strip().splitlines()[-1]
+        raise ValueError(f"{str(path)!r}: not an OpenCV YAML calibration ({reason})") from None
     try:
         if not storage.isOpened():
             raise ValueError(f"{str(path)!r}: not an OpenCV YAML calibration")

@@ -43,6 +43,7 @@ from selfsup_depth.networks import PoseNet, disp_to_depth, intrinsics_matrix, lo
 from selfsup_depth.networks.resnet import Normalization
 from selfsup_depth.recipes.base import Recipe, RecipeConfig, initial_weights_skipped
 from selfsup_depth.recipes.depth_network import build_depth_network
+from selfsup_depth.recipes.stereo import check_stereo_config, stereo_pose
 from selfsup_depth.warp import warp_frame
 
 __all__ = [
@@ -233,19 +234,7 @@ class DepthPoseRecipe(Recipe):
     config: DepthPoseConfig
 
     def __init__(self, config: DepthPoseConfig) -> None:
-        if not isinstance(config.use_stereo, bool):
-            raise TypeError(f"use_stereo: expected a bool, got {type(config.use_stereo).__name__}")
-        temporal = [f for f in config.frame_ids if f != 0]
-        if not temporal and not config.use_stereo:
-            raise ValueError(
-                f"frame_ids: {tuple(config.frame_ids)} leaves no source frame to warp; add neighbours "
-                "(Monodepth2's [0, -1, 1]) or set use_stereo=true with stereo data (Monodepth2's S)"
-            )
-        if not temporal and config.intrinsics == "learn":
-            raise ValueError(
-                "intrinsics: 'learn' predicts K with the pose network, which frame_ids=[0] (stereo only) "
-                "does not train; use the data's K (intrinsics=given) or add temporal frames"
-            )
+        check_stereo_config(config)
         super().__init__(config)
         self.register_forward_pre_hook(_mask_batch_hook, with_kwargs=True)
 
@@ -377,22 +366,6 @@ class DepthPoseRecipe(Recipe):
         """Whether training runs the pose network (some temporal source; not in Monodepth2's stereo-only S)."""
         return bool(self.temporal_source_ids())
 
-    def stereo_pose(self, batch: dict[str, Any]) -> torch.Tensor:
-        """The batch's ``stereo_T`` `(B, 4, 4)`: the ``T_src_from_tgt`` of the stereo source ``"s"``.
-
-        Raises:
-            ValueError: the batch has no ``stereo_T`` or no ``"s"`` frames (data without a second camera).
-        """
-        stereo_T = batch.get("stereo_T")
-        if stereo_T is None or STEREO_ID not in batch.get("color", {}):
-            frames = sorted(map(str, batch.get("color", {})))
-            raise ValueError(
-                "use_stereo: expected a batch with the stereo frame color['s'] and its 'stereo_T', got "
-                f"frames {frames} and {'a' if stereo_T is not None else 'no'} stereo_T (stereo data: a "
-                "SCARED-layout folder with image_03 and endoscope_calibration.yaml)"
-            )
-        return stereo_T
-
     def predict_disparities(self, image: torch.Tensor) -> dict[int, torch.Tensor]:
         """Sigmoid disparities per scale `{s: (B, 1, H/2^s, W/2^s)}` of images `(B, 3, H, W)`."""
         out = self.networks["depth"](image)
@@ -500,7 +473,7 @@ class DepthPoseRecipe(Recipe):
         pose_out = {f: self.pose_outputs(batch, f) for f in self.temporal_source_ids()}
         poses: dict[FrameId, torch.Tensor] = {f: o["T_src_from_tgt"] for f, o in pose_out.items()}
         if self.config.use_stereo:
-            poses[STEREO_ID] = self.stereo_pose(batch).to(target.dtype)
+            poses[STEREO_ID] = stereo_pose(batch).to(target.dtype)
         if self.config.intrinsics == "learn":
             out["intrinsics"] = torch.stack([o["intrinsics"] for o in pose_out.values()]).mean(0)
             out["K"] = intrinsics_matrix(out["intrinsics"], *_spatial_size(target))
