@@ -11,6 +11,12 @@ The demo's data (8 synthetic sequences of 24 frames at 64x96, the last 3 held ou
 - S: ``use_stereo=true``, ``frame_ids=[0]`` (Monodepth2's stereo-only mode, no pose network);
 - MS: ``use_stereo=true``, ``frame_ids=[0, -1, 1]`` (Monodepth2's best published setting).
 
+Each twice: with AF-SfMLearner's depth range 0.1-150 mm (the recipes' default), and with
+Monodepth2's stereo range, 0.1-100 in units of its nominal 0.1 baseline, in mm: ``min_depth`` =
+1 baseline, ``max_depth`` = 1000 baselines (4.14-4143 mm). The network starts at a sigmoid of
+about 0.5, a depth of about 2 ``min_depth``: 0.2 mm with the first range, so far from the scene
+that the stereo warp samples outside the right image and gives the depth no gradient.
+
 Each is scored on the held-out frames against the exact rendered depth twice: without any
 scaling (``--scaling none``: depth in mm as predicted) and with per-frame median scaling (the
 monocular protocol). The table also carries the flat baseline (a constant depth: exactly 1 after
@@ -33,8 +39,8 @@ import torch
 
 from selfsup_depth.atomic import atomic_write_bytes
 from selfsup_depth.data import create_dataset
+from selfsup_depth.data.scared import SCARED_BASELINE_MM
 from selfsup_depth.data.synthetic import LumenConfig, write_scared
-from selfsup_depth.data.synthetic.scared_layout import SCARED_BASELINE_MM
 from selfsup_depth.engine import TrainerConfig, train
 from selfsup_depth.evaluation import FlatPredictions, evaluate_depth
 from selfsup_depth.recipes import create_recipe
@@ -51,6 +57,9 @@ MODELS = {
     "S": {"use_stereo": True, "frame_ids": (0,)},
     "MS": {"use_stereo": True, "frame_ids": (0, -1, 1)},
 }
+BASELINE_RANGE = " (depth range in baselines)"
+"""The suffix of the runs whose depth range is Monodepth2's 0.1-100 in units of its nominal 0.1 baseline:
+``min_depth`` = 1 baseline, ``max_depth`` = 1000 baselines, in mm (the others keep AF-SfMLearner's 0.1-150 mm)."""
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
 
 
@@ -123,8 +132,11 @@ def main(argv: list[str] | None = None) -> int:
         atomic_write_bytes(results_file, (json.dumps(results, indent=2) + "\n").encode())
         write_table(args.out, results)
 
-    for label, stereo in MODELS.items():
-        if f"{label} trained" in results:
+    in_baselines = {"min_depth": args.baseline_mm, "max_depth": 1000 * args.baseline_mm}
+    runs = {**MODELS, **{label + BASELINE_RANGE: {**model, **in_baselines} for label, model in MODELS.items()}}
+    for label, stereo in runs.items():
+        untrained = "untrained network" + (BASELINE_RANGE if label.endswith(BASELINE_RANGE) else "")
+        if f"{label} trained" in results and untrained in results:
             print(f"{label}: done, skipped")
             continue
         torch.manual_seed(args.seed)
@@ -139,8 +151,12 @@ def main(argv: list[str] | None = None) -> int:
                 "median": score(FlatPredictions(constant), loader, "median"),
                 "constant_mm": constant,
             }
-            results["untrained network"] = {s: score(recipe, loader, s) for s in ("none", "median")}
             save()
+        if untrained not in results:  # the network before training, at this run's depth range
+            results[untrained] = {s: score(recipe, loader, s) for s in ("none", "median")}
+            save()
+        if f"{label} trained" in results:
+            continue
         start = time.perf_counter()
         trainer = TrainerConfig(
             run_dir=str(args.work_dir / "runs" / label),

@@ -316,3 +316,30 @@ def test_train_s_and_ms_on_a_scared_layout_stereo_folder_then_evaluate_without_m
     assert main(evaluate) == 0, capsys.readouterr().err
     result = json.loads(report.read_text())
     assert result["scaling"] == "none" and result["metrics"]["scale_median"] == 1.0  # no per-frame ratio
+
+
+def test_a_depth_range_that_puts_the_stereo_view_out_of_reach_warns_once_and_the_presets_do_not(stereo_root, caplog):
+    from selfsup_depth.recipes.stereo import STEREO_PRESETS, starting_disparity
+
+    batch = stereo_batch(stereo_root, frame_ids=(0,))
+    fx = float(batch["K"][0][0, 0, 0])
+    with caplog.at_level(logging.WARNING, logger="selfsup_depth.recipes.stereo"):
+        recipe = recipe_for("monodepth2", use_stereo=True, frame_ids=(0,))  # AF-SfMLearner's 0.1-150 mm
+        recipe.train_phase("main")
+        recipe(batch), recipe(batch)
+    warnings = [r.getMessage() for r in caplog.records if "stereo view is" in r.getMessage()]
+    shift = starting_disparity(recipe.config, fx, BASELINE)
+    assert len(warnings) == 1 and f"{shift:.0f} px away" in warnings[0] and shift > SIZE[1], warnings
+    caplog.clear()
+    for name, frame_ids in (("S", (0,)), ("MS", (0, -1, 1))):
+        preset = STEREO_PRESETS[name]
+        assert preset["use_stereo"] and preset["frame_ids"] == frame_ids
+        assert preset["max_depth"] == pytest.approx(1000 * preset["min_depth"])  # 0.1-100 in 0.1 baselines
+        recipe = create_recipe("monodepth2", preset=name, overrides={"height": SIZE[0], "width": SIZE[1],
+                                                                     "scales": (0,), "encoder_weights": "none"})  # fmt: skip
+        assert recipe.config.use_stereo and recipe.config.frame_ids == frame_ids
+        with caplog.at_level(logging.WARNING, logger="selfsup_depth.recipes.stereo"):
+            recipe.train_phase("main")
+            recipe(stereo_batch(stereo_root, frame_ids=frame_ids))
+        assert not [r for r in caplog.records if "stereo view is" in r.getMessage()]
+        assert starting_disparity(recipe.config, fx, BASELINE) < SIZE[1] / 2

@@ -272,6 +272,13 @@ def run_evaluate(
             # The checkpoint (and a --recipe that does not match it) is checked before the report path.
             recipe, state = load_recipe(source_path, recipe=args.recipe, recipes=recipes, create_recipe=create_recipe)
             config = recipe.config
+            if protocol.scaling == "none" and not getattr(config, "use_stereo", True):
+                say(
+                    "selfsup-depth evaluate: note: this model trained without stereo (use_stereo false): its depth "
+                    "has no known scale, so --scaling none scores an arbitrary one; metric depth needs a model "
+                    "trained with a known stereo baseline (see the stereo guide)",
+                    error=True,
+                )
         else:
             if args.recipe:
                 raise ValueError("--recipe: only with --checkpoint")

@@ -105,8 +105,8 @@ def run_render(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
+    from selfsup_depth.data.scared import SCARED_BASELINE_MM
     from selfsup_depth.data.synthetic import write_scared
-    from selfsup_depth.data.synthetic.scared_layout import SCARED_BASELINE_MM
 
     baseline = args.stereo_baseline_mm
     if baseline is None and args.stereo:

@@ -54,6 +54,7 @@ from selfsup_depth.data.splits import SplitLine
 __all__ = [
     "CALIBRATION_FILE",
     "POSE_READINGS",
+    "SCARED_BASELINE_MM",
     "SCARED_K_NORM",
     "SCAREDDataset",
     "read_scared_calibration",
@@ -69,6 +70,10 @@ SCARED_K_NORM = np.array([[0.82, 0.0, 0.5], [0.0, 1.02, 0.5], [0.0, 0.0, 1.0]])
 """AF-SfMLearner's normalised intrinsics for all of SCARED (about 1050 x 1044 px at 1280x1024)."""
 
 _LAYOUT_OFFSETS = {"af": (0, -1), "endodac": (-1, -1)}  # (image, ground truth) index offsets
+
+SCARED_BASELINE_MM = 4.14339018
+"""SCARED's stereo baseline, mm: ``-T[0]`` of dataset 1's ``endoscope_calibration.yaml`` (T = (-4.14339018,
+-0.0238197, -0.0019069) mm)."""
 
 CALIBRATION_FILE = "endoscope_calibration.yaml"
 """SCARED's per-keyframe stereo calibration (OpenCV FileStorage YAML), in the keyframe folder."""

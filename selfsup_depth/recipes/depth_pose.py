@@ -43,7 +43,7 @@ from selfsup_depth.networks import PoseNet, disp_to_depth, intrinsics_matrix, lo
 from selfsup_depth.networks.resnet import Normalization
 from selfsup_depth.recipes.base import Recipe, RecipeConfig, initial_weights_skipped
 from selfsup_depth.recipes.depth_network import build_depth_network
-from selfsup_depth.recipes.stereo import check_stereo_config, stereo_pose
+from selfsup_depth.recipes.stereo import check_stereo_config, stereo_pose, warn_if_out_of_reach
 from selfsup_depth.warp import warp_frame
 
 __all__ = [
@@ -474,6 +474,9 @@ class DepthPoseRecipe(Recipe):
         poses: dict[FrameId, torch.Tensor] = {f: o["T_src_from_tgt"] for f, o in pose_out.items()}
         if self.config.use_stereo:
             poses[STEREO_ID] = stereo_pose(batch).to(target.dtype)
+            if self.training and not getattr(self, "_stereo_reach_checked", False):
+                self._stereo_reach_checked = True
+                warn_if_out_of_reach(self.config, batch["K"][0], poses[STEREO_ID], target.shape[-1])
         if self.config.intrinsics == "learn":
             out["intrinsics"] = torch.stack([o["intrinsics"] for o in pose_out.values()]).mean(0)
             out["K"] = intrinsics_matrix(out["intrinsics"], *_spatial_size(target))

@@ -30,6 +30,7 @@ from selfsup_depth.recipes.depth_pose import (
     mean_over,
     upsample_to,
 )
+from selfsup_depth.recipes.stereo import STEREO_PRESETS
 
 __all__ = ["Monodepth2", "Monodepth2Config", "Monodepth2DASS", "Monodepth2DASSConfig", "upsample_to"]
 
@@ -70,7 +71,7 @@ class Monodepth2(DepthPoseRecipe):
     name = "monodepth2"
     config_class = Monodepth2Config
     phases = ("main",)
-    presets: ClassVar[dict[str, dict[str, Any]]] = {"endodac": ENDODAC}
+    presets: ClassVar[dict[str, dict[str, Any]]] = {"endodac": ENDODAC, **STEREO_PRESETS}
     config: Monodepth2Config
 
     def __init__(self, config: Monodepth2Config | None = None) -> None:

@@ -60,7 +60,7 @@ import numpy as np
 import torch
 
 from selfsup_depth import __version__
-from selfsup_depth.data.scared import CALIBRATION_FILE
+from selfsup_depth.data.scared import CALIBRATION_FILE, SCARED_BASELINE_MM
 from selfsup_depth.data.synthetic.config import LumenConfig, check_config, check_int, check_size
 from selfsup_depth.data.synthetic.render import LumenScene, derive_seed
 from selfsup_depth.geometry import invert_transform, normalized_to_pixel_intrinsics
@@ -89,11 +89,6 @@ def scared_camera_pose(T_cam_from_world: torch.Tensor) -> torch.Tensor:
     poses = T @ invert_transform(T[:1])[0]
     poses[0] = torch.eye(4, dtype=torch.float64)  # exactly, not up to rounding
     return poses
-
-
-SCARED_BASELINE_MM = 4.14339018
-"""SCARED's stereo baseline, mm: ``-T[0]`` of dataset 1's ``endoscope_calibration.yaml`` (T = (-4.14339018,
--0.0238197, -0.0019069) mm); the default of ``selfsup-depth render --stereo``."""
 
 
 def _points(depth: torch.Tensor, K: torch.Tensor) -> np.ndarray:
