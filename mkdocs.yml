@@ -56,6 +56,7 @@ nav:
       - One video, one command (fit): guides/fit.md
       - Use a published model: guides/published_models.md
       - Foundation backbones: guides/foundation_models.md
+      - Stereo and metric depth: guides/stereo.md
       - Deploy: guides/deploy.md
   - API:
       - Geometry: api/geometry.md

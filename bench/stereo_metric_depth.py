@@ -11,9 +11,11 @@ The demo's data (8 synthetic sequences of 24 frames at 64x96, the last 3 held ou
 - S: ``use_stereo=true``, ``frame_ids=[0]`` (Monodepth2's stereo-only mode, no pose network);
 - MS: ``use_stereo=true``, ``frame_ids=[0, -1, 1]`` (Monodepth2's best published setting).
 
-Each twice: with AF-SfMLearner's depth range 0.1-150 mm (the recipes' default), and with
-Monodepth2's stereo range, 0.1-100 in units of its nominal 0.1 baseline, in mm: ``min_depth`` =
-1 baseline, ``max_depth`` = 1000 baselines (4.14-4143 mm). The network starts at a sigmoid of
+Each with AF-SfMLearner's depth range 0.1-150 mm (the recipes' default), and with Monodepth2's
+stereo range, 0.1-100 in units of its nominal 0.1 baseline, in mm: ``min_depth`` = 1 baseline,
+``max_depth`` = 1000 baselines (4.14-4143 mm); M and MS also with Monodepth2's pose output scale
+in those units (0.01 x 10 baselines = 0.414 mm per unit of the pose network's output, against the
+demo's 0.01 mm). The network starts at a sigmoid of
 about 0.5, a depth of about 2 ``min_depth``: 0.2 mm with the first range, so far from the scene
 that the stereo warp samples outside the right image and gives the depth no gradient.
 
@@ -60,6 +62,8 @@ MODELS = {
 BASELINE_RANGE = " (depth range in baselines)"
 """The suffix of the runs whose depth range is Monodepth2's 0.1-100 in units of its nominal 0.1 baseline:
 ``min_depth`` = 1 baseline, ``max_depth`` = 1000 baselines, in mm (the others keep AF-SfMLearner's 0.1-150 mm)."""
+BASELINE_UNITS = " (depth range and pose scale in baselines)"
+"""The suffix of the runs that also take Monodepth2's pose output scale in those units: 0.01 x 10 baselines."""
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
 
 
@@ -94,16 +98,19 @@ def score(model, loader, scaling: str) -> dict:
 
 def write_table(out: Path, results: dict) -> None:
     lines = [
-        "| model | scaling | " + " | ".join(METRICS) + " | median ratio gt/pred |",
-        "|---|---|" + "---|" * (len(METRICS) + 1),
+        "| model | scaling | " + " | ".join(METRICS) + " | median ratio gt/pred | collapse detector |",
+        "|---|---|" + "---|" * (len(METRICS) + 2),
     ]
-    for label, row in results.items():
-        if label.startswith("_"):
-            continue
+    order = ["flat baseline"]
+    for suffix in ("", BASELINE_RANGE, BASELINE_UNITS):
+        order += [f"untrained network{suffix}", *(f"{label}{suffix} trained" for label in MODELS)]
+    for label in [name for name in order if name in results]:
+        row = results[label]
         for scaling in ("none", "median"):
             m = row[scaling]
             values = " | ".join(f"{m[k]:.4f}" for k in METRICS)
-            lines.append(f"| {label} | {scaling} | {values} | {m['scale_median']:.3f} |")
+            collapse = row.get("collapse", "") if scaling == "none" else ""
+            lines.append(f"| {label} | {scaling} | {values} | {m['scale_median']:.3f} | {collapse} |")
     atomic_write_bytes(out / "table.md", ("\n".join(lines) + "\n").encode())
 
 
@@ -133,9 +140,16 @@ def main(argv: list[str] | None = None) -> int:
         write_table(args.out, results)
 
     in_baselines = {"min_depth": args.baseline_mm, "max_depth": 1000 * args.baseline_mm}
-    runs = {**MODELS, **{label + BASELINE_RANGE: {**model, **in_baselines} for label, model in MODELS.items()}}
+    units = {**in_baselines, "pose_output_scale": 0.01 * args.baseline_mm / 0.1}
+    runs = {
+        **MODELS,
+        **{label + BASELINE_RANGE: {**model, **in_baselines} for label, model in MODELS.items()},
+        # S has no pose network: its run with the pose scale in baselines would repeat the one above
+        **{label + BASELINE_UNITS: {**model, **units} for label, model in MODELS.items() if label != "S"},
+    }
     for label, stereo in runs.items():
-        untrained = "untrained network" + (BASELINE_RANGE if label.endswith(BASELINE_RANGE) else "")
+        suffix = next((x for x in (BASELINE_RANGE, BASELINE_UNITS) if label.endswith(x)), "")
+        untrained = "untrained network" + suffix
         if f"{label} trained" in results and untrained in results:
             print(f"{label}: done, skipped")
             continue
@@ -174,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         row = {s: score(recipe, loader, s) for s in ("none", "median")}
         row["minutes"] = (time.perf_counter() - start) / 60
         row["steps"] = outcome.global_step
+        events = list(outcome.collapse_events)  # the engine's collapse detector (flat, or at a depth bound)
+        row["collapse"] = f"{events[0].kind} from step {events[0].step}" if events else "none"
         results[f"{label} trained"] = row
         save()
         print(f"{label}: abs_rel {row['none']['abs_rel']:.4f} unscaled, {row['median']['abs_rel']:.4f} median-scaled")

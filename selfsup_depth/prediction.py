@@ -63,6 +63,7 @@ __all__ = [
     "PredictOptions",
     "colorize_depth",
     "detect_image_mask",
+    "estimate_learned_intrinsics",
     "find_inputs",
     "has_network",
     "load_recipe",
@@ -334,3 +335,52 @@ class DepthPredictor:
         images = {0: {0: self.to_tensor(rgb)}, -1: {0: self.to_tensor(prev_rgb)}}
         pose = self.recipe.predict_pose({"color": images, "color_aug": images}, -1)
         return pose[0].double().cpu().numpy()
+
+
+@torch.no_grad()
+def estimate_learned_intrinsics(
+    recipe: Any,
+    frames: list[np.ndarray],
+    frame_stride: int = 1,
+    *,
+    max_targets: int = 32,
+    device: torch.device | str = "cpu",
+) -> np.ndarray:
+    """The normalised K `(3, 3)` a recipe trained with ``intrinsics="learn"`` predicts for some footage.
+
+    The pose network predicts K for each target and source pair (`DepthPoseRecipe.predict_intrinsics`,
+    the mean over the sources); this is the per-entry median over up to `max_targets` targets spread
+    over the footage, each with its neighbours at the recipe's ``frame_ids`` times `frame_stride`.
+    Multiply rows 0 and 1 by a frame's width and height for its pixel K (the learned K is
+    normalised by the image size, so it holds at any size of the same field of view).
+
+    Args:
+        recipe: a depth-and-pose recipe with ``intrinsics="learn"``.
+        frames: consecutive frames `(H, W, 3)` uint8 RGB at the recipe's training size.
+        frame_stride: frames per unit of ``frame_ids`` (the stride it trained with).
+        max_targets: at most this many targets.
+        device: where to run the pose network.
+
+    Raises:
+        ValueError: the recipe does not learn K, or the footage is too short for one target.
+    """
+    if getattr(recipe.config, "intrinsics", "given") != "learn":
+        raise ValueError("recipe: expected one trained with intrinsics='learn' (it predicts no K otherwise)")
+    offsets = [f * frame_stride for f in recipe.temporal_source_ids()]
+    first, last = -min(0, *offsets), len(frames) - 1 - max(0, *offsets)
+    if last < first:
+        raise ValueError(f"frames: {len(frames)} frames hold no target with neighbours at {offsets}")
+    targets = np.unique(np.linspace(first, last, min(max_targets, last - first + 1)).round().astype(int))
+    recipe = recipe.to(device).eval()
+
+    def images(indices: np.ndarray) -> torch.Tensor:
+        stacked = np.stack([frames[int(i)] for i in indices]).astype(np.float32) / 255.0
+        return torch.from_numpy(stacked).permute(0, 3, 1, 2).to(device)
+
+    color = {0: {0: images(targets)}}
+    for f, offset in zip(recipe.temporal_source_ids(), offsets, strict=True):
+        color[f] = {0: images(targets + offset)}
+    K = recipe.predict_intrinsics({"color": color, "color_aug": color}).double().cpu()
+    height, width = color[0][0].shape[-2:]
+    normalised = K / torch.tensor([[width], [height], [1.0]], dtype=torch.float64)
+    return normalised.median(dim=0).values.numpy()

@@ -42,6 +42,8 @@ RESUMABLE = frozenset(
 
 _FRAME_STRIDE_DATA = ("frames", "sfm_clip")  # the --data that read --frame-stride
 _FRAMES_ONLY = ("intrinsics", "mask")
+LEARN = "learn"
+"""``--intrinsics learn``: no K is known; the pose network learns it (the recipe's ``intrinsics="learn"``)."""
 DATA_FILE_KEYS = (*_FRAMES_ONLY, "frame_stride", "on_bad_frame")
 """The ``run`` keys handed to the dataset builder as data options (``--intrinsics``, ``--mask``,
 ``--frame-stride``, ``--on-bad-frame``)."""
@@ -75,6 +77,8 @@ def _train_flags(args: argparse.Namespace) -> dict[str, Any]:
         "trainer.tensorboard": True if args.tensorboard else None,
         "encoder_weights": args.encoder_weights,
         "vgg_weights": args.vgg_weights,
+        # --intrinsics learn: the recipe's intrinsics setting (the pose network predicts K)
+        "intrinsics": "learn" if getattr(args, "intrinsics", None) == LEARN else None,
     }
 
 
@@ -93,6 +97,8 @@ def _new_run_section(args: argparse.Namespace) -> dict[str, Any]:
     """The ``run`` section of a new run's config.json: what a resume reads back, paths absolute."""
     data = args.data or "synthetic"
     given = {k: getattr(args, k, None) for k in DATA_FILE_KEYS}
+    if given["intrinsics"] == LEARN and data != "frames":
+        given["intrinsics"] = None  # the recipe learns K; data with its own K keeps it for the loader
     frames_only = [k for k in _FRAMES_ONLY if given[k] is not None]
     if frames_only and data != "frames":
         raise ValueError(f"--{', --'.join(frames_only)}: only --data frames reads them, not {data!r}")
@@ -121,7 +127,10 @@ def _new_run_section(args: argparse.Namespace) -> dict[str, Any]:
 
 def _training_camera(dataset: Any) -> dict[str, Any]:
     """``{"K_normalized": 3x3 list}`` of the training frames (from the first sample), or {} when the
-    samples carry no ``K_norm``; checkpoints record it for ``predict --dataset-intrinsics``."""
+    samples carry no ``K_norm`` or no known K (``--intrinsics learn``: a placeholder); checkpoints
+    record it for ``predict --dataset-intrinsics``."""
+    if getattr(dataset, "learn_intrinsics", False):
+        return {}
     sample = dataset[0] if len(dataset) else None
     K_norm = sample.get("K_norm") if isinstance(sample, Mapping) else None
     return {} if K_norm is None else {"K_normalized": [[float(v) for v in row] for row in K_norm.tolist()]}

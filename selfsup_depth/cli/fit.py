@@ -78,8 +78,10 @@ def add_fit_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
     parser.add_argument(
         "--intrinsics",
         required=True,
-        metavar="K.txt|FX,FY,CX,CY",
-        help="pixel K of the footage's frames: a K file (a 3x3 K, or fx fy cx cy) or four numbers",
+        metavar="K.txt|FX,FY,CX,CY|learn",
+        help="pixel K of the footage's frames: a K file (a 3x3 K, or fx fy cx cy) or four numbers; "
+        "'learn' when the camera was never calibrated: the pose network learns K (intrinsics=learn), "
+        "and the reconstruction uses the learned K (written to fit.json)",
     )
     parser.add_argument(
         "--mask",
@@ -211,6 +213,19 @@ def _predict(
     return entries
 
 
+def _learned_K(
+    args: argparse.Namespace, checkpoint: Path, frames: list[Any], stride: int, footage: tuple[int, int]
+) -> Any:
+    """The pixel K `(3, 3)` at the footage's size that a ``--intrinsics learn`` run's pose network predicts."""
+    import numpy as np
+
+    from selfsup_depth.prediction import DepthPredictor, estimate_learned_intrinsics
+
+    predictor = DepthPredictor.from_checkpoint(str(checkpoint), device=args.device)
+    K_norm = estimate_learned_intrinsics(predictor.recipe, frames, stride, device=predictor.device)
+    return K_norm * np.array([[footage[1]], [footage[0]], [1.0]])
+
+
 def _files(entries: list[dict[str, Any]]) -> list[str]:
     return [str(path) for entry in entries for path in entry.get("files", [])]
 
@@ -257,9 +272,11 @@ def _run_fit(args: argparse.Namespace) -> int:
         output.mkdir(parents=True, exist_ok=True)
         recipe_class = lookup_recipe(RECIPES, args.recipe)
         footage = footage_size(source)
-        K = read_intrinsics(args.intrinsics, "--intrinsics")
-        _check_principal_point(K, footage, "--intrinsics")
-        intrinsics = ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+        learn = args.intrinsics == "learn"
+        K = None if learn else read_intrinsics(args.intrinsics, "--intrinsics")
+        if K is not None:
+            _check_principal_point(K, footage, "--intrinsics")
+        intrinsics = "learn" if K is None else ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
         size = training_size(args.size, footage)
         published = published_settings(recipe_class, args.preset, args.overrides)
         frame_ids = tuple(published.frame_ids)
@@ -314,7 +331,7 @@ def _run_fit(args: argparse.Namespace) -> int:
             "frames": len(frames),
             "frame_size": list(footage),
             "fps": fps,
-            "intrinsics": K.tolist(),
+            "intrinsics": "learn" if K is None else K.tolist(),
             "recipe": args.recipe,
             "preset": args.preset,
             "training_size": list(size),
@@ -363,6 +380,11 @@ def _run_fit(args: argparse.Namespace) -> int:
             previous = {}
     up_to_date = previous.get("predicted_step") == step and all(Path(p).is_file() for p in previous.get("files", []))
     try:
+        if learn:  # the reconstruction needs a K: the one the pose network learned, at the footage's size
+            K_learned = _learned_K(args, checkpoint, frames, plan["stride"], footage)
+            plan["intrinsics"] = ",".join(repr(float(v)) for v in (*K_learned.diagonal()[:2], *K_learned[:2, 2]))
+            report["learned_intrinsics"] = K_learned.tolist()
+            say(f"      learned K at {footage[1]}x{footage[0]}: fx, fy, cx, cy = {plan['intrinsics']}")
         if up_to_date:
             say(f"[3/4] depth, poses and reconstruction of step {step} are up to date in {output / 'depth'}")
             report["outputs"] = previous.get("outputs", {})

@@ -148,6 +148,13 @@ def _training_K(predictor: Any, checkpoint: str) -> tuple[np.ndarray, str | None
     None; or, for a checkpoint that records none, SCARED's K and a note saying so."""
     from selfsup_depth.data.scared import SCARED_K_NORM
 
+    recipe_config = getattr(getattr(predictor, "recipe", None), "config", None)
+    if getattr(recipe_config, "intrinsics", "given") == "learn":
+        raise ValueError(
+            f"--dataset-intrinsics: {checkpoint} learned its K (intrinsics=learn) and records none of its "
+            "training frames; give --intrinsics (fit --intrinsics learn writes the learned K to fit.json, "
+            "selfsup_depth.prediction.estimate_learned_intrinsics predicts it for any footage)"
+        )
     recorded = (getattr(predictor, "training_data", None) or {}).get("K_normalized")
     if recorded is not None:
         return np.asarray(recorded, dtype=np.float64), None

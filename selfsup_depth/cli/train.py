@@ -267,9 +267,9 @@ def add_train_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     )
     parser.add_argument(
         "--intrinsics",
-        metavar="K.txt|FX,FY,CX,CY",
+        metavar="K.txt|FX,FY,CX,CY|learn",
         help="--data frames: pixel K of the original frames: a file (a 3x3 K, or fx fy cx cy) or "
-        "four comma-separated numbers",
+        "four comma-separated numbers; 'learn' (any data): the pose network predicts K (intrinsics=learn)",
     )
     parser.add_argument(
         "--mask",

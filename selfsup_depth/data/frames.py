@@ -230,7 +230,8 @@ class FramesDataset(FrameSequenceDataset):
     Args:
         root: a folder of frames (sorted by name) or a video file.
         intrinsics: the pixel K of the original frames: a K file, ``"fx,fy,cx,cy"`` or an array
-            (:func:`read_intrinsics`).
+            (:func:`read_intrinsics`); ``"learn"`` when none is known and the recipe learns it
+            (the samples then carry a placeholder K: `learn_intrinsics`).
         split: None (every frame whose neighbours exist) or split lines ``<name> <index>`` with
             `name` the folder's (or the video file's) name and `index` the 0-based position.
         mask: None, or the valid image area: a mask image or an `(H, W)` array (:func:`read_mask`),
@@ -281,7 +282,10 @@ class FramesDataset(FrameSequenceDataset):
         if isinstance(frame_stride, bool) or not isinstance(frame_stride, int) or frame_stride < 1:
             raise ValueError(f"frame_stride: expected an integer >= 1, got {frame_stride!r}")
         self.source, self.frame_stride = Path(os.path.abspath(source)), frame_stride
-        self.K_stored = read_intrinsics(intrinsics, "intrinsics")
+        self.learn_intrinsics = isinstance(intrinsics, str) and intrinsics == "learn"
+        """No K is known (``intrinsics="learn"``): the samples carry the learned head's starting K (f = 1,
+        the image centre), which the recipes' warps do not use (`selfsup_depth.networks.intrinsics`)."""
+        self.K_stored = np.eye(3) if self.learn_intrinsics else read_intrinsics(intrinsics, "intrinsics")
         self._intrinsics_name = str(intrinsics) if isinstance(intrinsics, (str, os.PathLike)) else "intrinsics"
         self._mask_source = mask
         self._masks: dict[Any, Any] = {}
@@ -309,7 +313,7 @@ class FramesDataset(FrameSequenceDataset):
             probe = cv2.VideoCapture(str(self.source))  # the size from the header: a bad K fails before decoding
             header = (int(probe.get(cv2.CAP_PROP_FRAME_HEIGHT)), int(probe.get(cv2.CAP_PROP_FRAME_WIDTH)))
             probe.release()
-            if min(header) > 0:
+            if min(header) > 0 and not self.learn_intrinsics:
                 _check_principal_point(self.K_stored, header, f"intrinsics ({self._intrinsics_name})")
             decoded, size, peak, problems = decode_video(
                 str(self.source), _video_frame(str(self.source), int(height), int(width), crop_box),
@@ -332,6 +336,8 @@ class FramesDataset(FrameSequenceDataset):
         self.stored_size = size
         # A K that does not fit the frames (a normalised one) is refused here, before any training
         # (and in `train --dry-run`), not at the first sample.
+        if self.learn_intrinsics:  # the learned head's starting point: f = 1 (normalised), the centre
+            self.K_stored = np.array([[size[1], 0.0, size[1] / 2], [0.0, size[0], size[0] / 2], [0.0, 0.0, 1.0]])
         _check_principal_point(self.K_stored, size, f"intrinsics ({self._intrinsics_name})")
         if _is_auto(mask):
             assert peak is not None  # asked for with brightest=True
@@ -444,6 +450,9 @@ def frames_training_dataset(root: Path | str | None, split: str, config: dict[st
 
     Raises:
         ValueError: no ``intrinsics`` in `config`, or `split` not one of train, val, test.
+
+    ``intrinsics="learn"`` (``train --intrinsics learn``) needs the recipe to learn K too
+    (``intrinsics=learn``, which ``--intrinsics learn`` sets).
     """
     if root is None:
         raise FileNotFoundError("--data-root: the 'frames' data needs a folder of frames or a video file")

@@ -272,8 +272,6 @@ class SCAREDDataset(FrameSequenceDataset):
         K_norm: normalised `(3, 3)` intrinsics; default :data:`SCARED_K_NORM`.
         load_depth: read ground truth (off by default: AF-SfMLearner trains without it).
         load_pose: read ``T_cam_from_world`` from ``frame_data`` (off by default).
-        stereo: also read the other view (frame id ``"s"``) and ``stereo_T`` from the keyframe's
-            calibration (module docs); SCARED's ``T`` is in mm, like its depth.
         pose_reading: how ``camera-pose`` gives ``T_cam_from_world``: ``"as_stored"`` (it is
             `T_cam_from_keyframe`, AF-SfMLearner's reading), ``"inverted"`` (it is `T_keyframe_from_cam`,
             EndoDAC's) or ``"auto"`` (default): the first time a pose of a keyframe folder is read, its
@@ -282,7 +280,9 @@ class SCAREDDataset(FrameSequenceDataset):
             warning, when the folder has no scene points to check with). :meth:`pose_reading_of` says
             which is used. Without `load_pose` nothing is checked until :meth:`pose_reading_of` is called.
         **kwargs: `height`, `width`, `frame_ids`, `num_scales`, `crop`, `transform`, `on_error`,
-            `check_files` of :class:`~selfsup_depth.data.base.FrameSequenceDataset`.
+            `check_files` and `stereo` of :class:`~selfsup_depth.data.base.FrameSequenceDataset`;
+            with ``stereo=True`` the other view (frame id ``"s"``) and ``stereo_T`` from the
+            keyframe's calibration (module docs; SCARED's ``T`` is in mm, like its depth).
 
     Examples:
         >>> import tempfile, cv2
