@@ -44,8 +44,13 @@ METHODS: dict[str, tuple[str, str, str | None]] = {
     "monodepth2": ("Monodepth2", "monodepth2", None),
     "af_sfmlearner": ("AF-SfMLearner", "af_sfmlearner", None),
     "mdass": ("M-DASS (ID-6: DA + SS)", "mdass", "6"),
+    "mdass_da": ("M-DASS ID-2 (DA only)", "mdass", "2"),
+    "mdass_ss": ("M-DASS ID-4 (SS only)", "mdass", "4"),
 }
-"""Study name -> (label, recipe, preset)."""
+"""Study name -> (label, recipe, preset). ``mdass_da`` and ``mdass_ss`` are the ablation that separates
+M-DASS' two add-ons (``--methods mdass_da mdass_ss``); the default study runs the first three."""
+
+DEFAULT_METHODS = ("monodepth2", "af_sfmlearner", "mdass")
 
 PAIRS = (("mdass", "af_sfmlearner"), ("af_sfmlearner", "monodepth2"))
 """The paired differences reported (first minus second, per seed)."""
@@ -64,7 +69,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--clip", type=Path, help="the SfM clip folder (default: $SELFSUP_DEPTH_SFM_CLIP)")
     parser.add_argument("--out", type=Path, default=Path("runs/real_video_study"), help="results (JSON, tables)")
     parser.add_argument("--work-dir", type=Path, help="run folders and fit outputs (default OUT/work; GBs)")
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=list(METHODS))
     parser.add_argument("--parts", nargs="+", default=list(PARTS), choices=list(PARTS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=DEFAULT_STEPS, help=f"training steps (default {DEFAULT_STEPS})")
@@ -319,8 +324,9 @@ def job_order(methods: Sequence[str], seeds: Sequence[int]) -> list[tuple[int, s
     """
     first, rest = list(seeds[:1]), list(seeds[1:])
     jobs = [(seed, m) for seed in first for m in methods]
-    jobs += [(seed, m) for seed in rest for m in methods if m != "mdass"]
-    return jobs + [(seed, "mdass") for seed in rest if "mdass" in methods]
+    costly = [m for m in methods if METHODS[m][1] == "mdass"]
+    jobs += [(seed, m) for seed in rest for m in methods if m not in costly]
+    return jobs + [(seed, m) for seed in rest for m in costly]
 
 
 def run_study(args: argparse.Namespace, clip: Path) -> None:

@@ -54,7 +54,7 @@ def test_summary_pairs_the_seeds_both_methods_finished(tmp_path):
 
 
 def test_every_recipe_runs_once_before_any_second_seed():
-    order = study.job_order(list(study.METHODS), [0, 1, 2])
+    order = study.job_order(list(study.DEFAULT_METHODS), [0, 1, 2])
     assert order[:3] == [(0, "monodepth2"), (0, "af_sfmlearner"), (0, "mdass")]
     assert order[-2:] == [(1, "mdass"), (2, "mdass")] and len(order) == 9
 
