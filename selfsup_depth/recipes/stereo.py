@@ -91,7 +91,7 @@ def starting_disparity(config: Any, fx: float, baseline: float) -> float:
     Examples:
         >>> from types import SimpleNamespace as Config
         >>> round(starting_disparity(Config(min_depth=0.1, max_depth=150.0), 78.72, 4.14), 1)  # about 0.2 mm
-        1628.4
+        1630.6
     """
     scaled = 1.0 / config.max_depth + (1.0 / config.min_depth - 1.0 / config.max_depth) * 0.5
     return fx * baseline * scaled
