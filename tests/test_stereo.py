@@ -343,3 +343,22 @@ def test_a_depth_range_that_puts_the_stereo_view_out_of_reach_warns_once_and_the
             recipe(stereo_batch(stereo_root, frame_ids=frame_ids))
         assert not [r for r in caplog.records if "stereo view is" in r.getMessage()]
         assert starting_disparity(recipe.config, fx, BASELINE) < SIZE[1] / 2
+
+
+def test_stereo_only_training_runs_under_torchrun_with_its_unused_pose_network(stereo_root, tmp_path):
+    """DDP waits for a gradient of every parameter that requires one: the S pose network must not."""
+    import os
+    import subprocess
+    import sys
+
+    torchrun = Path(sys.executable).parent / "torchrun"
+    if not torchrun.exists():
+        pytest.skip("torchrun is not installed next to the interpreter")
+    command = [str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "selfsup_depth.cli", "train",
+               "--recipe", "monodepth2", "--preset", "S", "--data", "scared", "--data-root", str(stereo_root),
+               "--run-dir", str(tmp_path / "run"), "--device", "cpu", *SMALL, "--batch-size", "1"]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+    done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=180)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "max_steps: 2 steps" in done.stdout
+    assert (tmp_path / "run" / "checkpoints" / "latest.pt").is_file()

@@ -384,7 +384,8 @@ def run_train(
         check_train_settings(recipe_class, recipe_config, trainer_config, origin=_origin(args))
         from selfsup_depth.engine.run_lock import ensure_unlocked
 
-        ensure_unlocked(trainer_config.run_dir)  # a folder another process writes: refused before any work
+        if os.environ.get("RANK", "0") == "0":  # torchrun's other ranks: rank 0 holds the folder's lock
+            ensure_unlocked(trainer_config.run_dir)  # a folder another process writes: refused before any work
         if create_dataset is None:
             from selfsup_depth.data import create_dataset as default_create_dataset
             from selfsup_depth.data.registry import get_dataset_spec

@@ -145,10 +145,12 @@ class Trainer(CheckpointMixin):
         if not context.distributed:
             return self.recipe
         # DDP registers the parameters that require grad when it is built: make every trained one do so
-        # now, even if the recipe's current phase froze it, so that each phase's gradients are reduced.
-        for params in self.phase_params.values():
-            for param in params:
-                param.requires_grad_(True)
+        # now, even if the recipe's current phase froze it, so that each phase's gradients are reduced,
+        # and every other one not (a network no phase trains, such as the pose network of stereo-only
+        # training, would otherwise wait for gradients that never come).
+        trained = {id(param) for params in self.phase_params.values() for param in params}
+        for param in self.recipe.parameters():
+            param.requires_grad_(id(param) in trained)
         find_unused = self.config.find_unused_parameters
         if find_unused is None:
             find_unused = len(self.recipe.phases) > 1
