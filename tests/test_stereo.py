@@ -362,3 +362,22 @@ def test_stereo_only_training_runs_under_torchrun_with_its_unused_pose_network(s
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "max_steps: 2 steps" in done.stdout
     assert (tmp_path / "run" / "checkpoints" / "latest.pt").is_file()
+
+
+def test_a_stereo_cache_is_built_with_cache_stereo_and_a_mono_cache_names_the_flag(stereo_root, tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "data"
+    shutil.copytree(stereo_root, root)
+    size = f"{SIZE[0]}x{SIZE[1]}"
+    train = ["train", "--recipe", "monodepth2", "--preset", "S", "--data", "scared", "--data-root", str(root),
+             *SMALL, "--dry-run"]  # fmt: skip
+    assert main(["cache", "--data", "scared", "--data-root", str(root), "--size", size, "--no-progress",
+                 "--out", str(tmp_path / "mono")]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main([*train, "--cache-dir", str(tmp_path / "mono"), "--run-dir", str(tmp_path / "r1")]) == 2
+    error = capsys.readouterr().err
+    assert "the dataset reads the stereo view, the cache holds none" in error and "--stereo --out" in error
+    assert main(["cache", "--data", "scared", "--data-root", str(root), "--size", size, "--no-progress", "--stereo",
+                 "--out", str(tmp_path / "stereo")]) == 0  # fmt: skip
+    assert main([*train, "--cache-dir", str(tmp_path / "stereo"), "--run-dir", str(tmp_path / "r2")]) == 0

@@ -62,6 +62,11 @@ def add_cache_parser(subparsers) -> argparse.ArgumentParser:
         "--mask", metavar="MASK.png|auto", help="--data frames: the image mask, as train takes it (checked here)"
     )
     parser.add_argument("--size", type=_size, required=True, help="HEIGHTxWIDTH of the cached frames, e.g. 256x320")
+    parser.add_argument(
+        "--stereo",
+        action="store_true",
+        help="also cache the other stereo view of the training frames (for use_stereo; SCARED layout)",
+    )
     parser.add_argument("--out", default=None, help="the cache folder (default DATA_ROOT/.frame_cache/HxW)")
     parser.add_argument("--workers", type=_workers, default=1, help="decoding processes (default 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace --out even if it is not a frame cache")
@@ -71,13 +76,14 @@ def add_cache_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def cache_datasets(
-    name: str, root: str | None, size: tuple[int, int], options: dict[str, Any] | None = None
+    name: str, root: str | None, size: tuple[int, int], options: dict[str, Any] | None = None, *, stereo: bool = False
 ) -> tuple[list[Any], list[str]]:
     """The loaders whose frames ``selfsup-depth cache --data NAME`` stores, and why others were left out.
 
     Those are the train, val and test splits of the dataset's training data and the test split of its
     depth- and pose-evaluation data, each where the dataset has it and it loads. `options` are the
-    training builder's data options (``intrinsics`` and ``mask`` of ``--data frames``).
+    training builder's data options (``intrinsics`` and ``mask`` of ``--data frames``). With
+    `stereo` the training split also holds the other stereo view of each target (``use_stereo``).
 
     Raises:
         ValueError: an unknown name, data that is not read from frame files (the rendered lumen), a
@@ -100,7 +106,7 @@ def cache_datasets(
             f"--data-root {str(path)!r}: a video's frames are decoded into memory once when training "
             "starts, so there is nothing to cache; cache a folder of frames"
         )
-    config = {"height": size[0], "width": size[1], "scales": (0,)}
+    config = {"height": size[0], "width": size[1], "scales": (0,), "use_stereo": bool(stereo)}
     builders: list[tuple[str, Callable[[], Any]]] = []
     if spec.train is not None:
         builders += [
@@ -171,7 +177,9 @@ def run_cache(args: argparse.Namespace) -> int:
 
     try:
         options = {"intrinsics": getattr(args, "intrinsics", None), "mask": getattr(args, "mask", None)}
-        datasets, skipped = cache_datasets(args.data, args.data_root, args.size, options)
+        datasets, skipped = cache_datasets(
+            args.data, args.data_root, args.size, options, stereo=getattr(args, "stereo", False)
+        )
     except (ValueError, FileNotFoundError) as err:
         say(f"selfsup-depth cache: error: {err}", error=True)
         return EXIT_USAGE

@@ -89,7 +89,8 @@ def _scared_train(*, root: Path, split: str, config: dict[str, Any]):
         width=config.get("width", 320),
         num_scales=num_scales,
         frame_ids=tuple(config.get("frame_ids", (0, -1, 1))),
-        stereo=bool(config.get("use_stereo", False)),  # a stereo recipe's "s" frame and stereo_T
+        # a stereo recipe's "s" frame and stereo_T, for training (validation scores depth alone)
+        stereo=bool(config.get("use_stereo", False)) and split == "train",
         load_depth=split != "train",
         pose_reading=config.get("pose_reading") or "auto",
         on_error="skip" if config.get("on_bad_frame") == "skip" else "raise",  # --on-bad-frame

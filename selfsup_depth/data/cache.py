@@ -113,9 +113,10 @@ def _stat(path: Path) -> tuple[int, int]:
 
 def _rebuild_hint(folder: Path, manifest: dict[str, Any]) -> str:
     height, width = manifest.get("size", ("H", "W"))
+    stereo = " --stereo" if manifest.get("stereo") else ""
     return (
         f"rebuild it: selfsup-depth cache --data {manifest.get('data', 'NAME')} --data-root "
-        f"{manifest.get('root', 'ROOT')} --size {height}x{width} --out {folder}"
+        f"{manifest.get('root', 'ROOT')} --size {height}x{width}{stereo} --out {folder}"
     )
 
 
@@ -245,9 +246,13 @@ class FrameCache:
         needed = list(dict.fromkeys(relpath for relpath, _ in cache_frames(dataset)))
         missing = [relpath for relpath in needed if relpath not in self.rows]
         if missing:
+            stereo = getattr(dataset, "stereo", False) and not self.manifest.get("stereo")
+            hint = _rebuild_hint(self.folder, {**self.manifest, "stereo": True}) if stereo else self.hint
             raise StaleCacheError(
                 f"cache_dir: {str(self.folder)!r} lacks {len(missing)} of the dataset's "
-                f"{len(needed)} frames, first {missing[0]!r}; {self.hint}"
+                f"{len(needed)} frames, first {missing[0]!r}"
+                + (" (the dataset reads the stereo view, the cache holds none)" if stereo else "")
+                + f"; {hint}"
             )
         self.check_sources(needed)
 
@@ -411,6 +416,7 @@ def _build(
             "data": data,
             "root": root,
             "size": [height, width],
+            "stereo": any(getattr(d, "stereo", False) for d in datasets),
             "layout": "(N, 3, H, W) uint8 RGB",
             "interpolation": "cv2.INTER_AREA when shrinking, cv2.INTER_LINEAR when enlarging",
             "frames": entries,

@@ -181,7 +181,7 @@ def create_dataset(
     if root is None and spec.needs_root:
         raise FileNotFoundError(f"data_root: the {name!r} dataset needs --data-root")
     dataset = spec.builder("train")(root=None if root is None else Path(root), split=split, config=values)
-    if values.get("use_stereo") and not getattr(dataset, "stereo", False):
+    if values.get("use_stereo") and split == "train" and not getattr(dataset, "stereo", False):
         raise ValueError(
             f"use_stereo: the {name!r} data gives no stereo frames ({type(dataset).__name__}); stereo "
             "training reads a SCARED-layout folder with right frames (image_03) and each keyframe's "
