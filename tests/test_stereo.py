@@ -48,8 +48,10 @@ def photometric_gap(source: torch.Tensor, target: torch.Tensor, depth, T, K) -> 
 # -- the data layer ---------------------------------------------------------------------------------------
 
 
-def test_the_stereo_sample_warps_the_right_frame_into_the_left_far_better_than_the_opposite_sign(stereo_root):
-    sample = stereo_data(stereo_root)[1]
+def test_the_stereo_sample_warps_the_right_frame_into_the_left_far_better_than_the_opposite_sign(stereo_root, caplog):
+    with caplog.at_level(logging.WARNING, logger="selfsup_depth.data.scared"):
+        sample = stereo_data(stereo_root)[1]
+    assert not caplog.records  # the rendered calibration is rectified and its K is the warp's
     assert sorted(map(str, sample["color"])) == ["-1", "0", "1", "s"]
     assert sample["paths"]["s"].endswith("image_03/data/0000000003.png")
     T = sample["stereo_T"]
@@ -190,6 +192,9 @@ def test_a_rotated_calibration_is_flagged_and_an_unrectified_folder_warns_once(s
         data[0], data[1]
     warnings = [r.getMessage() for r in caplog.records if "does not look rectified" in r.getMessage()]
     assert len(warnings) == 1 and "M1 and M2 differ" in warnings[0]
+    # the warp's K (AF-SfMLearner's, at the 96 px frames) is not the 1280 px calibration's: said once
+    K_warnings = [r.getMessage() for r in caplog.records if "the warp's K" in r.getMessage()]
+    assert len(K_warnings) == 1 and "fx 1035.3 px" in K_warnings[0], K_warnings
     assert torch.allclose(data[0]["stereo_T"][:3, 3], torch.tensor([-4.14339018, -0.0238197, -0.0019069]))
 
 

@@ -331,7 +331,8 @@ class SCAREDDataset(FrameSequenceDataset):
             raise ValueError(f"K_norm: expected shape (3, 3), got {self.K_norm_stored.shape}")
         self.pose_reading = choose(pose_reading, {name: name for name in POSE_READINGS}, "pose_reading")
         self._folder_readings: dict[str, str] = {}  # each folder's reading, filled lazily (checked for "auto")
-        self._calibrations: dict[str, np.ndarray] = {}  # each folder's T_right_from_left, read once
+        self._calibrations: dict[str, dict[str, np.ndarray]] = {}  # each folder's calibration, read once
+        self._K_checked: set[str] = set()  # the folders whose calibrated K was compared with K_norm
         super().__init__(root, split, load_depth=load_depth, load_pose=load_pose, transform=transform, **kwargs)
 
     def _data_folder(self, line: SplitLine) -> Path:
@@ -366,8 +367,9 @@ class SCAREDDataset(FrameSequenceDataset):
     def stereo_files(self, line: SplitLine) -> list[Path]:
         return [self.calibration_path(line)]
 
-    def stereo_transform(self, line: SplitLine) -> np.ndarray:
-        """`T_src_from_tgt` of the other view: `[R | T]` (right from left) for a left target, else its inverse."""
+    def calibration(self, line: SplitLine) -> dict[str, np.ndarray]:
+        """The keyframe's calibration (:func:`read_scared_calibration`), read once per folder; the first
+        read warns when it does not look rectified (:func:`stereo_rectified_issue`)."""
         if line.folder not in self._calibrations:
             path = self.calibration_path(line)
             calibration = read_scared_calibration(path)
@@ -379,10 +381,14 @@ class SCAREDDataset(FrameSequenceDataset):
                     path,
                     issue,
                 )
-            right_from_left = np.eye(4)
-            right_from_left[:3, :3], right_from_left[:3, 3] = calibration["R"], calibration["T"]
-            self._calibrations[line.folder] = right_from_left
-        right_from_left = self._calibrations[line.folder]
+            self._calibrations[line.folder] = calibration
+        return self._calibrations[line.folder]
+
+    def stereo_transform(self, line: SplitLine) -> np.ndarray:
+        """`T_src_from_tgt` of the other view: `[R | T]` (right from left) for a left target, else its inverse."""
+        calibration = self.calibration(line)
+        right_from_left = np.eye(4)
+        right_from_left[:3, :3], right_from_left[:3, 3] = calibration["R"], calibration["T"]
         return right_from_left if line.side == "l" else np.linalg.inv(right_from_left)
 
     def _gt_folder(self, line: SplitLine, kind: str) -> Path:
@@ -426,7 +432,21 @@ class SCAREDDataset(FrameSequenceDataset):
 
     def pixel_intrinsics(self, line: SplitLine, image_size: tuple[int, int]) -> np.ndarray:
         height, width = image_size
-        return self.K_norm_stored * np.array([[width], [height], [1.0]])
+        K = self.K_norm_stored * np.array([[width], [height], [1.0]])
+        if self.stereo and line.folder not in self._K_checked:
+            self._K_checked.add(line.folder)
+            calibrated = self.calibration(line).get("M1" if line.side == "l" else "M2")
+            if calibrated is not None and abs(K[0, 0] / calibrated[0, 0] - 1) > 0.01:
+                logger.warning(
+                    "%s: the warp's K (fx %.1f px, from K_norm) and the calibration's (fx %.1f px) differ by "
+                    "%+.1f %%: stereo depth is fx * baseline / disparity, so its millimetres are off by as much; "
+                    "pass K_norm = the calibrated K divided by the image size",
+                    self.calibration_path(line),
+                    K[0, 0],
+                    calibrated[0, 0],
+                    100 * (K[0, 0] / calibrated[0, 0] - 1),
+                )
+        return K
 
     def discover(self) -> list[SplitLine]:
         """Left frames of every ``datasetX/keyframeY`` under the root."""
