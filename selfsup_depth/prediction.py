@@ -345,6 +345,7 @@ def estimate_learned_intrinsics(
     *,
     max_targets: int = 32,
     device: torch.device | str = "cpu",
+    mask: np.ndarray | None = None,
 ) -> np.ndarray:
     """The normalised K `(3, 3)` a recipe trained with ``intrinsics="learn"`` predicts for some footage.
 
@@ -360,6 +361,8 @@ def estimate_learned_intrinsics(
         frame_stride: frames per unit of ``frame_ids`` (the stride it trained with).
         max_targets: at most this many targets.
         device: where to run the pose network.
+        mask: the image mask `(H, W)` (1 inside the endoscope's image) the recipe trained with: the
+            frames are multiplied by it, as training showed them to the pose network.
 
     Raises:
         ValueError: the recipe does not learn K, or the footage is too short for one target.
@@ -373,9 +376,12 @@ def estimate_learned_intrinsics(
     targets = np.unique(np.linspace(first, last, min(max_targets, last - first + 1)).round().astype(int))
     recipe = recipe.to(device).eval()
 
+    keep = None if mask is None else torch.as_tensor(np.asarray(mask, dtype=np.float32)).to(device)
+
     def images(indices: np.ndarray) -> torch.Tensor:
         stacked = np.stack([frames[int(i)] for i in indices]).astype(np.float32) / 255.0
-        return torch.from_numpy(stacked).permute(0, 3, 1, 2).to(device)
+        batch = torch.from_numpy(stacked).permute(0, 3, 1, 2).to(device)
+        return batch if keep is None else batch * keep
 
     color = {0: {0: images(targets)}}
     for f, offset in zip(recipe.temporal_source_ids(), offsets, strict=True):

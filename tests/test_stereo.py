@@ -318,9 +318,16 @@ def test_train_s_and_ms_on_a_scared_layout_stereo_folder_then_evaluate_without_m
     report = tmp_path / "report.json"
     evaluate = ["evaluate", "--checkpoint", str(ms_run / "checkpoints/latest.pt"), "--data", "scared",
                 "--data-root", str(stereo_root), "--scaling", "none", "--output", str(report)]  # fmt: skip
-    assert main(evaluate) == 0, capsys.readouterr().err
+    assert main(evaluate) == 0
+    assert "note:" not in capsys.readouterr().err  # a stereo model's depth is in mm
     result = json.loads(report.read_text())
     assert result["scaling"] == "none" and result["metrics"]["scale_median"] == 1.0  # no per-frame ratio
+    mono_run = tmp_path / "mono"
+    assert main([*common, "--run-dir", str(mono_run)]) == 0
+    capsys.readouterr()
+    evaluate[2] = str(mono_run / "checkpoints/latest.pt")
+    assert main([*evaluate, "--overwrite"]) == 0
+    assert "this model trained without stereo (use_stereo false)" in capsys.readouterr().err
 
 
 def test_a_depth_range_that_puts_the_stereo_view_out_of_reach_warns_once_and_the_presets_do_not(stereo_root, caplog):
@@ -386,3 +393,16 @@ def test_a_stereo_cache_is_built_with_cache_stereo_and_a_mono_cache_names_the_fl
     assert main(["cache", "--data", "scared", "--data-root", str(root), "--size", size, "--no-progress", "--stereo",
                  "--out", str(tmp_path / "stereo")]) == 0  # fmt: skip
     assert main([*train, "--cache-dir", str(tmp_path / "stereo"), "--run-dir", str(tmp_path / "r2")]) == 0
+
+
+def test_scaling_none_notes_a_converted_model_and_a_monocular_one_but_not_a_stereo_one(capsys):
+    from types import SimpleNamespace
+
+    from selfsup_depth.cli.evaluate import _note_unscaled
+
+    _note_unscaled(SimpleNamespace(use_stereo=True), {"source": {"layout": "monodepth2"}})
+    assert "converted published model predicts depth in the units it was trained in" in capsys.readouterr().err
+    _note_unscaled(SimpleNamespace(use_stereo=False), {})
+    assert "trained without stereo" in capsys.readouterr().err
+    _note_unscaled(SimpleNamespace(use_stereo=True), {})
+    assert capsys.readouterr().err == ""

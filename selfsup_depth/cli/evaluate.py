@@ -50,6 +50,26 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 
+def _note_unscaled(config: Any, state: dict[str, Any]) -> None:
+    """``--scaling none`` on a model whose depth is not in mm: say why its numbers mean little."""
+    stored = state.get("source")
+    source: dict[str, Any] = stored if isinstance(stored, dict) else {}
+    if source.get("layout"):  # converted from a published folder: its own depth units
+        say(
+            "selfsup-depth evaluate: note: a converted published model predicts depth in the units it was "
+            f"trained in ({source['layout']}: a stereo Monodepth2 model in tenths of its baseline, metres x 5.4 on "
+            "KITTI), not mm; --scaling FACTOR applies its factor",
+            error=True,
+        )
+    elif not getattr(config, "use_stereo", True):
+        say(
+            "selfsup-depth evaluate: note: this model trained without stereo (use_stereo false): its depth "
+            "has no known scale, so --scaling none scores an arbitrary one; metric depth needs a model "
+            "trained with a known stereo baseline (see the stereo guide)",
+            error=True,
+        )
+
+
 def parse_scaling(text: str) -> str | float:
     """``--scaling``: ``"median"``, ``"none"`` or a number."""
     if text in ("median", "none"):
@@ -272,13 +292,8 @@ def run_evaluate(
             # The checkpoint (and a --recipe that does not match it) is checked before the report path.
             recipe, state = load_recipe(source_path, recipe=args.recipe, recipes=recipes, create_recipe=create_recipe)
             config = recipe.config
-            if protocol.scaling == "none" and not getattr(config, "use_stereo", True):
-                say(
-                    "selfsup-depth evaluate: note: this model trained without stereo (use_stereo false): its depth "
-                    "has no known scale, so --scaling none scores an arbitrary one; metric depth needs a model "
-                    "trained with a known stereo baseline (see the stereo guide)",
-                    error=True,
-                )
+            if protocol.scaling == "none":
+                _note_unscaled(config, state)
         else:
             if args.recipe:
                 raise ValueError("--recipe: only with --checkpoint")

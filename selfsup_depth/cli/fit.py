@@ -214,7 +214,7 @@ def _predict(
 
 
 def _learned_K(
-    args: argparse.Namespace, checkpoint: Path, frames: list[Any], stride: int, footage: tuple[int, int]
+    args: argparse.Namespace, checkpoint: Path, frames: list[Any], stride: int, footage: tuple[int, int], mask: Any
 ) -> Any:
     """The pixel K `(3, 3)` at the footage's size that a ``--intrinsics learn`` run's pose network predicts."""
     import numpy as np
@@ -222,7 +222,7 @@ def _learned_K(
     from selfsup_depth.prediction import DepthPredictor, estimate_learned_intrinsics
 
     predictor = DepthPredictor.from_checkpoint(str(checkpoint), device=args.device)
-    K_norm = estimate_learned_intrinsics(predictor.recipe, frames, stride, device=predictor.device)
+    K_norm = estimate_learned_intrinsics(predictor.recipe, frames, stride, device=predictor.device, mask=mask)
     return K_norm * np.array([[footage[1]], [footage[0]], [1.0]])
 
 
@@ -381,7 +381,7 @@ def _run_fit(args: argparse.Namespace) -> int:
     up_to_date = previous.get("predicted_step") == step and all(Path(p).is_file() for p in previous.get("files", []))
     try:
         if learn:  # the reconstruction needs a K: the one the pose network learned, at the footage's size
-            K_learned = _learned_K(args, checkpoint, frames, plan["stride"], footage)
+            K_learned = _learned_K(args, checkpoint, frames, plan["stride"], footage, mask)
             plan["intrinsics"] = ",".join(repr(float(v)) for v in (*K_learned.diagonal()[:2], *K_learned[:2, 2]))
             report["learned_intrinsics"] = K_learned.tolist()
             say(f"      learned K at {footage[1]}x{footage[0]}: fx, fy, cx, cy = {plan['intrinsics']}")
