@@ -312,3 +312,12 @@ def test_cli_bad_inputs_say_what_and_write_nothing(tmp_path, checkpoint, small_c
     )
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_ders_of_a_model_with_no_accurate_pixel_is_infinite_not_a_division_by_zero():
+    import math
+
+    from selfsup_depth.evaluation.robustness_scores import ders
+
+    far = {"abs_rel": 0.99, "sq_rel": 35.0, "rmse": 40.0, "rmse_log": 5.3, "a1": 0.0, "a2": 0.0, "a3": 0.0}
+    assert ders(far, [far, far]) == math.inf

@@ -322,6 +322,12 @@ def test_train_s_and_ms_on_a_scared_layout_stereo_folder_then_evaluate_without_m
     assert "note:" not in capsys.readouterr().err  # a stereo model's depth is in mm
     result = json.loads(report.read_text())
     assert result["scaling"] == "none" and result["metrics"]["scale_median"] == 1.0  # no per-frame ratio
+    robustness = ["robustness", "--checkpoint", str(ms_run / "checkpoints/latest.pt"), "--data", "scared",
+                  "--data-root", str(stereo_root), "--scaling", "none", "--corruptions", "gaussian_noise",
+                  "--severities", "1", "--no-plot", "--output-dir", str(tmp_path / "robust")]  # fmt: skip
+    assert main(robustness) == 0, capsys.readouterr().err
+    reports = list((tmp_path / "robust").rglob("*.json"))
+    assert reports and all(json.loads(r.read_text()).get("scaling", "none") == "none" for r in reports)
     mono_run = tmp_path / "mono"
     assert main([*common, "--run-dir", str(mono_run)]) == 0
     capsys.readouterr()

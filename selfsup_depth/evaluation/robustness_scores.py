@@ -121,6 +121,10 @@ def ders(
         weights: weights of δ1, δ2, δ3.
         lam: the robustness weight λ.
 
+    Returns:
+        The score (lower is better); ``inf`` when every δ is 0 at every severity (no accuracy to
+        divide by: say, unscaled depth far from the truth).
+
     Raises:
         ValueError: no severity, a clean error of 0, or a missing metric.
 
@@ -138,6 +142,8 @@ def ders(
     error_term = float(np.sum(rows[1:, :4].mean(axis=0) / base))
     accuracy_term = float(np.sum(rows[:, 4:].mean(axis=0) * np.asarray(weights, dtype=np.float64)))
     robustness = float(np.mean(np.std(rows[1:] - rows[0], axis=0)))
+    if accuracy_term == 0:  # no pixel within 1.25**3 of the truth at any severity: unbounded, the worst score
+        return math.inf
     return error_term / accuracy_term * math.exp(-lam * robustness)
 
 
