@@ -144,10 +144,9 @@ class Trainer(CheckpointMixin):
     def _wrap(self, context: DistributedContext) -> nn.Module:
         if not context.distributed:
             return self.recipe
-        # DDP registers the parameters that require grad when it is built: make every trained one do so
-        # now, even if the recipe's current phase froze it, so that each phase's gradients are reduced,
-        # and every other one not (a network no phase trains, such as the pose network of stereo-only
-        # training, would otherwise wait for gradients that never come).
+        # DDP registers the parameters that require grad when it is built: every trained one (even if the
+        # current phase froze it) and no other (an untrained network, such as stereo-only training's pose
+        # network, would otherwise wait for gradients that never come).
         trained = {id(param) for params in self.phase_params.values() for param in params}
         for param in self.recipe.parameters():
             param.requires_grad_(id(param) in trained)
