@@ -412,3 +412,20 @@ def test_scaling_none_notes_a_converted_model_and_a_monocular_one_but_not_a_ster
     assert "trained without stereo" in capsys.readouterr().err
     _note_unscaled(SimpleNamespace(use_stereo=True), {})
     assert capsys.readouterr().err == ""
+
+
+def test_the_endodac_layout_reads_the_right_folder_and_the_keyframe_calibration(tmp_path):
+    import cv2
+
+    keyframe = tmp_path / "train" / "dataset1" / "keyframe1"
+    for side, value in (("left", 60), ("right", 120)):
+        (keyframe / "data" / side).mkdir(parents=True)
+        for index in range(3):
+            cv2.imwrite(str(keyframe / "data" / side / f"frame_data{index:06d}.png"), np.full((32, 48, 3), value, np.uint8))
+    (keyframe / "endoscope_calibration.yaml").write_text(SCARED_YAML)
+    data = SCAREDDataset(tmp_path, ["dataset1/keyframe1\t2\tl"], layout="endodac", height=16, width=24,
+                         num_scales=1, stereo=True)  # fmt: skip
+    sample = data[0]
+    assert sample["paths"]["s"].endswith("data/right/frame_data000001.png")
+    assert float(sample["color"]["s"][0].mean()) == pytest.approx(120 / 255, abs=1e-6)
+    assert sample["stereo_T"][0, 3].item() == pytest.approx(-4.14339018)
