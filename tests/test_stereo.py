@@ -100,10 +100,9 @@ def test_the_flip_changes_the_sign_of_the_baseline_and_the_flipped_pair_still_wa
 
 def test_the_renderer_writes_the_right_view_exactly_and_keeps_the_left_view_as_before(stereo_root, tmp_path):
     mono = write_scared(tmp_path / "mono", 1, 5, SIZE, seed=3)
-    for name in ("0000000002.png", "groundtruth/scene_points000001.tiff"):
-        left_stereo = (stereo_root / "dataset1/keyframe1/image_02/data" / name).read_bytes()
-        if name.endswith(".png"):
-            assert left_stereo == (mono / "dataset1/keyframe1/image_02/data" / name).read_bytes()
+    for frame in range(1, 6):  # the left frames are those of a render without the right camera, byte for byte
+        name = f"dataset1/keyframe1/image_02/data/{frame:010d}.png"
+        assert (stereo_root / name).read_bytes() == (mono / name).read_bytes()
     scene = LumenScene(5, derive_seed(3, 0))
     _, right_depth = scene.render(1, *SIZE, baseline_mm=BASELINE)
     path = stereo_root / "dataset1/keyframe1/image_02/data/groundtruth/scene_points000001.tiff"
@@ -429,3 +428,12 @@ def test_the_endodac_layout_reads_the_right_folder_and_the_keyframe_calibration(
     assert sample["paths"]["s"].endswith("data/right/frame_data000001.png")
     assert float(sample["color"]["s"][0].mean()) == pytest.approx(120 / 255, abs=1e-6)
     assert sample["stereo_T"][0, 3].item() == pytest.approx(-4.14339018)
+
+
+def test_a_converted_stereo_model_keeps_its_temporal_frame_ids_without_monodepth2s_appended_s():
+    from selfsup_depth.convert import _stereo_settings
+
+    assert _stereo_settings(None, {"frame_ids": [0, -1, 1]}) == {}
+    assert _stereo_settings(True, {"frame_ids": [0, "s"]}) == {"use_stereo": True, "frame_ids": (0,)}
+    assert _stereo_settings(True, {"frame_ids": [0, -1, 1, "s"]}) == {"use_stereo": True, "frame_ids": (0, -1, 1)}
+    assert _stereo_settings(True, None) == {"use_stereo": True}

@@ -190,15 +190,14 @@ class _TrainHintFilter(contextlib.AbstractContextManager):
 
 
 def _predict(
-    args: argparse.Namespace, source: Path, checkpoint: Path, folder: Path, plan: Mapping[str, Any]
+    predictor: Any, source: Path, checkpoint: Path, folder: Path, plan: Mapping[str, Any]
 ) -> list[dict[str, Any]]:
     from selfsup_depth.data.frames import read_intrinsics
-    from selfsup_depth.prediction import DepthPredictor, PredictOptions, find_inputs, write_manifest, write_predictions
+    from selfsup_depth.prediction import PredictOptions, find_inputs, write_manifest, write_predictions
 
     sources, errors = find_inputs([source])
     if errors:
         raise ValueError("; ".join(errors))
-    predictor = DepthPredictor.from_checkpoint(str(checkpoint), device=args.device)
     options = PredictOptions(
         reconstruct=True,
         overwrite=True,
@@ -213,15 +212,12 @@ def _predict(
     return entries
 
 
-def _learned_K(
-    args: argparse.Namespace, checkpoint: Path, frames: list[Any], stride: int, footage: tuple[int, int], mask: Any
-) -> Any:
+def _learned_K(predictor: Any, frames: list[Any], stride: int, footage: tuple[int, int], mask: Any) -> Any:
     """The pixel K `(3, 3)` at the footage's size that a ``--intrinsics learn`` run's pose network predicts."""
     import numpy as np
 
-    from selfsup_depth.prediction import DepthPredictor, estimate_learned_intrinsics
+    from selfsup_depth.prediction import estimate_learned_intrinsics
 
-    predictor = DepthPredictor.from_checkpoint(str(checkpoint), device=args.device)
     K_norm = estimate_learned_intrinsics(predictor.recipe, frames, stride, device=predictor.device, mask=mask)
     return K_norm * np.array([[footage[1]], [footage[0]], [1.0]])
 
@@ -379,9 +375,15 @@ def _run_fit(args: argparse.Namespace) -> int:
         except json.JSONDecodeError:
             previous = {}
     up_to_date = previous.get("predicted_step") == step and all(Path(p).is_file() for p in previous.get("files", []))
+    from selfsup_depth.prediction import DepthPredictor
+
     try:
+        # read once, for the learned K and the predictions (nothing to read when both are up to date)
+        predictor = (
+            None if up_to_date and not learn else DepthPredictor.from_checkpoint(str(checkpoint), device=args.device)
+        )
         if learn:  # the reconstruction needs a K: the one the pose network learned, at the footage's size
-            K_learned = _learned_K(args, checkpoint, frames, plan["stride"], footage, mask)
+            K_learned = _learned_K(predictor, frames, plan["stride"], footage, mask)
             plan["intrinsics"] = ",".join(repr(float(v)) for v in (*K_learned.diagonal()[:2], *K_learned[:2, 2]))
             report["learned_intrinsics"] = K_learned.tolist()
             say(f"      learned K at {footage[1]}x{footage[0]}: fx, fy, cx, cy = {plan['intrinsics']}")
@@ -392,7 +394,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         else:
             say(f"[3/4] depth of every frame, chained poses and the fused reconstruction (step {step})")
             tick = time.perf_counter()
-            entries = _predict(args, source, checkpoint, output / "depth", plan)
+            entries = _predict(predictor, source, checkpoint, output / "depth", plan)
             timings["predict_s"] = time.perf_counter() - tick
             files = _files(entries)
             say("[4/4] exporting the depth and pose networks (float16)")
