@@ -37,7 +37,8 @@ def test_cap_fraction_counts_pixels_within_one_percent_of_each_cap():
 
 def test_monitor_reports_a_collapse_once_when_it_starts_and_again_after_a_recovery():
     monitor = CollapseMonitor(0.1, 150.0)
-    healthy = torch.linspace(5, 50, 64).reshape(1, 1, 8, 8).expand(2, 1, 8, 8)
+    ramp = torch.linspace(5, 50, 64).reshape(1, 1, 8, 8)
+    healthy = torch.cat([ramp, ramp.transpose(-1, -2)])  # two images, two different maps
     flat = torch.full((2, 1, 8, 8), 42.0) + 1e-6 * torch.rand(2, 1, 8, 8)
     assert monitor.update(1, healthy) is None
     event = monitor.update(2, flat)

@@ -120,8 +120,11 @@ def test_the_eq2_gradient_reaches_only_the_masked_target_branch():
     torch.manual_seed(0)
     recipe = create_recipe(
         "mdass",
-        overrides={"height": 64, "width": 64, "scales": (0, 1), "use_semantic": False, "encoder_weights": "none"},
-    )
+        overrides={
+            "height": 64, "width": 64, "scales": (0, 1), "use_semantic": False, "encoder_weights": "none",
+            "da_scales": "all",  # every scale's masked depth gets Eq. 2's gradient (the default: the finest only)
+        },
+    )  # fmt: skip
     recipe.train_phase("main")
     batch = synthetic_batch()
     outputs = recipe(batch, "main")
@@ -161,3 +164,18 @@ def test_the_paper_s_pseudo_label_differs_from_the_unmasked_variant():
             values[mode] = float(recipe.losses(batch, outputs, "main")["mask_depth"])
         assert ("source_depth" in outputs) == (mode == "warped_source")
     assert values["warped_source"] != pytest.approx(values["unmasked"], rel=1e-3)
+
+
+def test_eq2_reaches_only_the_finest_scale_by_default():
+    torch.manual_seed(0)
+    recipe = create_recipe(
+        "mdass",
+        overrides={"height": 64, "width": 64, "scales": (0, 1), "use_semantic": False, "encoder_weights": "none"},
+    )
+    assert recipe.config.da_scales == "finest"
+    recipe.train_phase("main")
+    batch = synthetic_batch()
+    outputs = recipe(batch, "main")
+    eq2 = recipe.addon("mask_augmentation").loss_terms(recipe, batch, outputs)["mask_depth"]
+    fine, coarse = torch.autograd.grad(eq2, [outputs["masked_depth"][0], outputs["masked_depth"][1]], allow_unused=True)
+    assert fine is not None and fine.abs().sum() > 0 and coarse is None

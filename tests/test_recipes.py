@@ -435,6 +435,9 @@ def test_mdass_config_keeps_its_fields_in_order():
         "da_pseudo_label",
         "da_normalise",
         "da_joint_forward",
+        "da_schedule",
+        "da_ramp",
+        "da_scales",
     ]
     assert names(SemanticConsistencyConfig) == [
         "use_semantic",

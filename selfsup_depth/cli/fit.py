@@ -365,7 +365,8 @@ def _run_fit(args: argparse.Namespace) -> int:
     state = load_checkpoint(checkpoint)  # read once: its step, its collapse events, then the export
     step = int(state["global_step"])
     events = list(state.get("collapse_monitor", {}).get("events", []))
-    report.update(trained_steps=step, collapse_events=events)
+    actions = list(state.get("collapse_monitor", {}).get("actions", []))
+    report.update(trained_steps=step, collapse_events=events, collapse_actions=actions)
 
     report_path = output / "fit.json"
     previous: dict[str, Any] = {}
@@ -431,12 +432,17 @@ def _run_fit(args: argparse.Namespace) -> int:
     if mask_path is not None:
         say(f"  mask: {mask_path}")
     say(f"  every file: {report_path}")
-    if events:
-        for event in events:
-            say(
-                f"warning: depth collapse at step {event['step']} ({event['kind']}, spread {event['spread']:.2g}): "
-                "the depth maps are (nearly) flat and say nothing about the scene; see the training guide, "
-                "'Collapse'",
-                error=True,
-            )
+    for event in events:
+        scale = f" at scale {event['scale']}" if event.get("scale") else ""
+        say(
+            f"warning: depth collapse at step {event['step']}{scale} ({event['kind']}, spread {event['spread']:.2g}): "
+            "such depth maps say little about the scene; see the training guide, 'Collapse'",
+            error=True,
+        )
+    for action in actions:
+        if action.get("action") == "rollback":
+            term = f"{action['term']!r} turned down x{action['factor']:g}" if action.get("term") else "no term named"
+            say(f"  rolled back at step {action['step']} to step {action['restored_step']} ({term})")
+        elif action.get("action") == "stop":
+            say(f"  training stopped at the collapse (step {action['step']}, on_collapse=stop)")
     return EXIT_OK

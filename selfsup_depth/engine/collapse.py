@@ -13,6 +13,19 @@ The `CollapseMonitor` watches the depth the recipe predicts for the training tar
   1e-3) the depth is called flat.
 - **at a cap**: the fraction of pixels whose depth lies within 1 % of ``max_depth`` (or of
   ``min_depth``). Above ``cap_fraction`` (default 0.95) the depth is called at the cap.
+- **split**: more than ``split_fraction`` (default 0.25) of the pixels at a cap, but not all: part
+  of the map saturated (AF-SfMLearner's failure on short clips: the rim of the round image far, the
+  interior piled up at ``min_depth``). ``rim_ratio`` (the median depth of the mask's outer ring over
+  the interior's) is measured beside it.
+- **image ignored**: with two or more images in the batch, the share of the per-image log-depth
+  pattern that differs between the images, `image_dependence`. A network that outputs the same
+  map whatever it sees has a share of 0; on the sinus clip (similar frames, 128x160) learning runs
+  measured 0.014-0.075 and M-DASS' collapsing run 0.000 at its coarsest scale from step 30, 40
+  steps before its full-resolution map turned flat. Below ``dependence_threshold`` (default 1e-3)
+  the depth is called image-ignored.
+
+Every check runs on every scale the recipe predicts (a dict ``{scale: depth}``), the coarsest
+first to break: the event names the scale.
 
 A collapse is reported once, at the step it starts (a ``WARNING`` log line and the progress bar's
 ``collapse`` field), and again only after the depth has recovered and collapsed anew. Every
@@ -37,7 +50,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["CollapseEvent", "CollapseMonitor", "depth_cap_fraction", "depth_spread"]
+__all__ = ["CollapseEvent", "CollapseMonitor", "depth_cap_fraction", "depth_spread", "image_dependence", "rim_ratio"]
 
 logger = logging.getLogger(__name__)
 
@@ -79,6 +92,51 @@ def depth_spread(depth: torch.Tensor, mask: torch.Tensor | None = None) -> torch
 
 
 @torch.no_grad()
+def image_dependence(depth: torch.Tensor, mask: torch.Tensor | None = None) -> float:
+    """The share of a batch's log-depth pattern that differs between its images, in [0, 1].
+
+    Each image's log depth minus its mean (inside the pixels every image's mask keeps) is its
+    pattern n_i; with m the batch's mean pattern, the share is sum (n_i - m)^2 / sum n_i^2. It is 0
+    when every image gets the same map (the network ignores its input) and NaN for one image or a
+    batch of constant maps.
+
+    Args:
+        depth: `(B, 1, H, W)` positive depth.
+        mask: optional `(B, 1, h, w)` image mask.
+    """
+    keep = _check_depth(depth, mask).all(dim=0, keepdim=True).expand_as(depth)
+    if depth.shape[0] < 2 or int(keep[0].sum()) < 2:
+        return float("nan")
+    log_depth = depth.detach().double().clamp_min(1e-12).log()
+    count = keep.sum(dim=(1, 2, 3), keepdim=True)
+    pattern = torch.where(keep, log_depth - (log_depth * keep).sum(dim=(1, 2, 3), keepdim=True) / count, 0.0)
+    total = float((pattern**2).sum())
+    if total <= 0:
+        return float("nan")
+    return float(((pattern - pattern.mean(dim=0, keepdim=True)) ** 2).sum()) / total
+
+
+@torch.no_grad()
+def rim_ratio(depth: torch.Tensor, mask: torch.Tensor | None = None, width: float = 0.08) -> float:
+    """Median depth of the mask's outer ring over the median of the interior (batch median).
+
+    The ring is the pixels of the mask within `width` x the image's smaller side of its edge (of
+    the image's edge with no mask). About 1-2 for a healthy lumen; AF-SfMLearner's split failure
+    puts the rim far and the interior near, a large ratio.
+    """
+    keep = _check_depth(depth, mask).float()
+    radius = max(1, round(width * min(depth.shape[-2:])))
+    padded = torch.nn.functional.pad(keep, (radius,) * 4, value=0.0)
+    interior = -torch.nn.functional.max_pool2d(-padded, 2 * radius + 1, stride=1) > 0.5
+    ring, inner = (keep > 0.5) & ~interior, interior
+    ratios = []
+    for b in range(depth.shape[0]):
+        if ring[b].any() and inner[b].any():
+            ratios.append(float(depth[b][ring[b]].median() / depth[b][inner[b]].median().clamp_min(1e-12)))
+    return float(torch.tensor(ratios).median()) if ratios else float("nan")
+
+
+@torch.no_grad()
 def depth_cap_fraction(
     depth: torch.Tensor, min_depth: float, max_depth: float, mask: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -101,15 +159,21 @@ class CollapseEvent:
 
     Attributes:
         step: the global step (1-based: the step just taken).
-        kind: ``"flat"`` (spread below the threshold), ``"at_max_depth"`` or ``"at_min_depth"``.
-        spread: the batch's median per-image depth spread (std / mean).
-        cap_fraction: the batch's mean fraction of pixels at the cap of `kind` (0 for ``"flat"``).
+        kind: ``"flat"`` (spread below the threshold), ``"at_max_depth"``, ``"at_min_depth"``,
+            ``"split"`` (part of the map at a cap) or ``"image_ignored"`` (the same map for every image).
+        spread: the batch's median per-image depth spread (std / mean) at `scale`.
+        cap_fraction: the batch's mean fraction of pixels at the cap of `kind` (both caps for
+            ``"split"``; 0 for ``"flat"`` and ``"image_ignored"``).
+        scale: the output scale that collapsed (0: full resolution).
+        dependence: `image_dependence` at `scale` (NaN for a batch of one).
     """
 
     step: int
     kind: str
     spread: float
     cap_fraction: float
+    scale: int = 0
+    dependence: float = float("nan")
 
     def message(self) -> str:
         """One line for the log: what collapsed, at which step, what it measured."""
@@ -117,11 +181,14 @@ class CollapseEvent:
             "flat": "the predicted depth turned flat",
             "at_max_depth": "the predicted depth sits at max_depth",
             "at_min_depth": "the predicted depth sits at min_depth",
+            "split": "part of the predicted depth sits at a depth cap (a split map)",
+            "image_ignored": "the predicted depth no longer follows the image (the same map for every image)",
         }[self.kind]
+        where = f" at scale {self.scale}" if self.scale else ""
         return (
-            f"depth collapse at step {self.step}: {what} (per-image spread std/mean {self.spread:.2g}, "
-            f"{100 * self.cap_fraction:.0f} % of pixels at the cap); such a model scores the flat "
-            "baseline (see the training guide, 'Collapse')"
+            f"depth collapse at step {self.step}{where}: {what} (per-image spread std/mean {self.spread:.2g}, "
+            f"{100 * self.cap_fraction:.0f} % of pixels at a cap, image dependence {self.dependence:.2g}); "
+            "such a model scores about the flat baseline (see the training guide, 'Collapse')"
         )
 
 
@@ -133,6 +200,9 @@ class CollapseMonitor:
         max_depth: the recipe's depth cap (`None`: no cap check).
         spread_threshold: a batch's median per-image spread below this is "flat".
         cap_fraction: a batch whose mean fraction of pixels at a cap exceeds this is "at the cap".
+        split_fraction: more than this fraction at the caps together (and no cap above
+            `cap_fraction`) is "split"; 1 turns the check off.
+        dependence_threshold: an `image_dependence` below this is "image ignored"; 0 turns it off.
     """
 
     def __init__(
@@ -142,16 +212,25 @@ class CollapseMonitor:
         *,
         spread_threshold: float = 1e-3,
         cap_fraction: float = 0.95,
+        split_fraction: float = 0.25,
+        dependence_threshold: float = 1e-3,
     ) -> None:
         if not spread_threshold >= 0:
             raise ValueError(f"spread_threshold: expected >= 0, got {spread_threshold!r}")
         if not 0 < cap_fraction <= 1:
             raise ValueError(f"cap_fraction: expected a fraction in (0, 1], got {cap_fraction!r}")
+        if not 0 < split_fraction <= 1:
+            raise ValueError(f"split_fraction: expected a fraction in (0, 1] (1: off), got {split_fraction!r}")
+        if not 0 <= dependence_threshold < 1:
+            raise ValueError(f"dependence_threshold: expected a share in [0, 1) (0: off), got {dependence_threshold!r}")
         self.min_depth, self.max_depth = min_depth, max_depth
         self.spread_threshold, self.cap_fraction = spread_threshold, cap_fraction
+        self.split_fraction, self.dependence_threshold = split_fraction, dependence_threshold
         self.events: list[CollapseEvent] = []
         self.collapsed = False
         self.last: dict[str, float] = {}
+        self.actions: list[dict[str, Any]] = []
+        """What training did about the collapses (`selfsup_depth.engine.rollback`), saved in checkpoints."""
 
     @classmethod
     def for_recipe(cls, recipe: Any, config: Any) -> CollapseMonitor:
@@ -162,9 +241,11 @@ class CollapseMonitor:
             getattr(caps, "max_depth", None),
             spread_threshold=config.collapse_spread,
             cap_fraction=config.collapse_cap_fraction,
+            split_fraction=config.collapse_split_fraction,
+            dependence_threshold=config.collapse_dependence,
         )
 
-    def watch(self, step: int, depth: torch.Tensor, mask: Any = None) -> CollapseEvent | None:
+    def watch(self, step: int, depth: Any, mask: Any = None) -> CollapseEvent | None:
         """:meth:`update`, and a ``WARNING`` log line with the event's message when a collapse starts."""
         event = self.update(step, depth, mask if isinstance(mask, torch.Tensor) else None)
         if event is not None:
@@ -172,40 +253,75 @@ class CollapseMonitor:
         return event
 
     def measure(self, depth: torch.Tensor, mask: torch.Tensor | None = None) -> dict[str, float]:
-        """``{"depth_spread", "at_max_depth", "at_min_depth"}`` of one batch (logged by the trainer)."""
+        """``{"depth_spread", "at_max_depth", "at_min_depth", "image_dependence", "rim_ratio"}`` of one
+        batch at one scale (logged by the trainer for scale 0)."""
         spread = float(depth_spread(depth, mask).median())
         at_max = at_min = 0.0
         if self.max_depth is not None and self.min_depth is not None:
             high, low = depth_cap_fraction(depth, self.min_depth, self.max_depth, mask)
             at_max, at_min = float(high.mean()), float(low.mean())
-        return {"depth_spread": spread, "at_max_depth": at_max, "at_min_depth": at_min}
+        return {
+            "depth_spread": spread,
+            "at_max_depth": at_max,
+            "at_min_depth": at_min,
+            "image_dependence": image_dependence(depth, mask),
+            "rim_ratio": rim_ratio(depth, mask),
+        }
 
-    def update(self, step: int, depth: torch.Tensor, mask: torch.Tensor | None = None) -> CollapseEvent | None:
-        """Measure a batch's depth at `step`; the new `CollapseEvent` when a collapse starts, else None."""
-        self.last = self.measure(depth, mask)
-        kind = None
-        if self.last["at_max_depth"] > self.cap_fraction:
-            kind = "at_max_depth"
-        elif self.last["at_min_depth"] > self.cap_fraction:
-            kind = "at_min_depth"
-        elif self.last["depth_spread"] < self.spread_threshold:
-            kind = "flat"
-        if kind is None:
+    def _kind(self, m: dict[str, float]) -> str | None:
+        if m["at_max_depth"] > self.cap_fraction:
+            return "at_max_depth"
+        if m["at_min_depth"] > self.cap_fraction:
+            return "at_min_depth"
+        if m["depth_spread"] < self.spread_threshold:
+            return "flat"
+        if self.split_fraction < 1 and m["at_max_depth"] + m["at_min_depth"] > self.split_fraction:
+            return "split"
+        if m["image_dependence"] < self.dependence_threshold:  # NaN (one image) compares False
+            return "image_ignored"
+        return None
+
+    def update(self, step: int, depth: Any, mask: torch.Tensor | None = None) -> CollapseEvent | None:
+        """Measure a batch's depth at `step`: one `(B, 1, H, W)` map, or ``{scale: map}`` (every scale
+        is checked, scale 0 is logged); the new `CollapseEvent` when a collapse starts, else None."""
+        scales = depth if isinstance(depth, dict) else {0: depth}
+        found: tuple[int, str, dict[str, float]] | None = None
+        for scale in sorted(scales, reverse=True):  # the coarsest scale breaks first
+            measured = self.measure(scales[scale], mask)
+            if scale == min(scales):
+                self.last = measured
+            kind = self._kind(measured)
+            if kind is not None and found is None:
+                found = (scale, kind, measured)
+        if found is None:
             self.collapsed = False
             return None
         if self.collapsed:
             return None
         self.collapsed = True
-        cap = self.last.get(kind, 0.0) if kind != "flat" else 0.0
-        event = CollapseEvent(step=step, kind=kind, spread=self.last["depth_spread"], cap_fraction=cap)
+        scale, kind, m = found
+        cap = {"flat": 0.0, "image_ignored": 0.0, "split": m["at_max_depth"] + m["at_min_depth"]}.get(kind, m.get(kind))
+        event = CollapseEvent(
+            step=step,
+            kind=kind,
+            spread=m["depth_spread"],
+            cap_fraction=float(cap or 0.0),
+            scale=int(scale),
+            dependence=m["image_dependence"],
+        )
         self.events.append(event)
         return event
 
     def state_dict(self) -> dict[str, Any]:
-        """The events and the current state, for checkpoints."""
-        return {"events": [dataclasses.asdict(e) for e in self.events], "collapsed": self.collapsed}
+        """The events, the actions taken and the current state, for checkpoints."""
+        return {
+            "events": [dataclasses.asdict(e) for e in self.events],
+            "collapsed": self.collapsed,
+            "actions": [dict(a) for a in self.actions],
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`'s output (a checkpoint without it leaves the monitor fresh)."""
         self.events = [CollapseEvent(**e) for e in state.get("events", [])]
         self.collapsed = bool(state.get("collapsed", False))
+        self.actions = [dict(a) for a in state.get("actions", [])]

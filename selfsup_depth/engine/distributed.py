@@ -17,9 +17,19 @@ from collections.abc import Iterator
 
 import torch
 import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import Dataset, DistributedSampler
 
-__all__ = ["DistributedContext", "ResumableSampler", "any_rank", "every_rank", "init_distributed", "shutdown"]
+__all__ = [
+    "DistributedContext",
+    "ResumableSampler",
+    "any_rank",
+    "every_rank",
+    "init_distributed",
+    "shutdown",
+    "wrap_for_ddp",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -140,3 +150,27 @@ class ResumableSampler(DistributedSampler):
 
     def __len__(self) -> int:
         return max(0, self.num_samples - self.start)
+
+
+def wrap_for_ddp(
+    recipe: nn.Module,
+    phase_params: dict[str, list[nn.Parameter]],
+    find_unused: bool | None,
+    context: DistributedContext,
+) -> nn.Module:
+    """The recipe itself on one process; under torchrun, the recipe in `DistributedDataParallel`.
+
+    DDP registers the parameters that require grad when it is built: every trained one (even if the
+    current phase froze it) and no other (an untrained network, such as stereo-only training's pose
+    network, would otherwise wait for gradients that never come). `find_unused` None means True for
+    recipes with several phases (each phase leaves the other's networks out of its graph).
+    """
+    if not context.distributed:
+        return recipe
+    trained = {id(param) for params in phase_params.values() for param in params}
+    for param in recipe.parameters():
+        param.requires_grad_(id(param) in trained)
+    if find_unused is None:
+        find_unused = len(getattr(recipe, "phases", ())) > 1
+    device_ids = [context.device.index] if context.device.type == "cuda" else None
+    return DistributedDataParallel(recipe, device_ids=device_ids, find_unused_parameters=find_unused)

@@ -168,3 +168,13 @@ class Interval:
 
     def means(self) -> dict[str, float]:
         return {name: float(total) / self.counts[name] for name, total in self.sums.items()}
+
+
+def progress_postfix(row: Mapping[str, float], collapse: Any, gradients: Any, config: Any) -> dict[str, str]:
+    """The progress bar's fields: each phase's total, a collapse's kind, and (with
+    ``config.grad_monitor_in_progress``) the loss term whose gradient leads (`engine.gradients`)."""
+    postfix = {k: f"{v:.4g}" for k, v in row.items() if k.endswith("/total")}
+    if collapse.collapsed:
+        postfix["collapse"] = collapse.events[-1].kind
+    lead = gradients.leading_term(gradients.last) if config.grad_monitor_in_progress else None
+    return {**postfix, **({"lead": lead} if lead else {})}

@@ -59,6 +59,19 @@ class TrainerConfig:
             depth flat when the batch's median per-image std / mean falls below this (0: off).
         collapse_cap_fraction: ... and at a depth cap when more than this fraction of its pixels lie
             within 1 % of the recipe's ``max_depth`` (or ``min_depth``).
+        collapse_split_fraction: ... split when more than this fraction lies at the caps together (1: off).
+        collapse_dependence: ... image-ignored when the batch's `image_dependence` falls below this (0: off).
+        on_collapse: what training does when the detector fires (`selfsup_depth.engine.rollback`):
+            ``"warn"`` (log it), ``"stop"`` (checkpoint and stop) or ``"rollback"`` (restore the state
+            before the collapse and turn the gradient monitor's leading term down; one process only).
+        rollback_every: with ``on_collapse="rollback"``, snapshot the state every this many healthy steps.
+        rollback_factor: ... the factor on the named term's weight at each rollback.
+        max_rollbacks: ... rollbacks at most; later collapses are only warned about.
+        grad_monitor_every: every this many steps, log each weighted loss term's gradient on the depth
+            network's disparity output (`selfsup_depth.engine.gradients`: ``grad/``, ``grad_logit/``
+            and ``level/`` columns per term in ``log.csv``); 0: off. The default, 10, is ``log_every``'s,
+            so that every log row carries one measurement (it costs a few per cent of those steps).
+        grad_monitor_in_progress: show the term with the largest logit gradient in the progress bar.
     """
 
     run_dir: str = "runs/train"
@@ -85,6 +98,14 @@ class TrainerConfig:
     dist_timeout_minutes: float = 60.0
     collapse_spread: float = 1e-3
     collapse_cap_fraction: float = 0.95
+    collapse_split_fraction: float = 0.25
+    collapse_dependence: float = 1e-3
+    on_collapse: str = "warn"
+    rollback_every: int = 10
+    rollback_factor: float = 0.1
+    max_rollbacks: int = 3
+    grad_monitor_every: int = 10
+    grad_monitor_in_progress: bool = False
 
     def __post_init__(self) -> None:
         if self.amp not in _AMP_CHOICES:
@@ -97,6 +118,20 @@ class TrainerConfig:
                 raise ValueError(f"{name}: expected a positive int or None, got {value!r}")
         if self.log_every < 1:
             raise ValueError(f"log_every: expected >= 1, got {self.log_every!r}")
+        if self.on_collapse not in ("warn", "stop", "rollback"):
+            raise ValueError(f"on_collapse: expected one of ('warn', 'stop', 'rollback'), got {self.on_collapse!r}")
+        if self.rollback_every < 1 or self.max_rollbacks < 0 or not 0 < self.rollback_factor < 1:
+            raise ValueError(
+                "rollback_every, max_rollbacks, rollback_factor: expected >= 1, >= 0 and a factor in (0, 1), got "
+                f"{self.rollback_every!r}, {self.max_rollbacks!r}, {self.rollback_factor!r}"
+            )
+        if not 0 < self.collapse_split_fraction <= 1 or not 0 <= self.collapse_dependence < 1:
+            raise ValueError(
+                "collapse_split_fraction, collapse_dependence: expected a fraction in (0, 1] and a share in [0, 1), "
+                f"got {self.collapse_split_fraction!r}, {self.collapse_dependence!r}"
+            )
+        if self.grad_monitor_every < 0:
+            raise ValueError(f"grad_monitor_every: expected >= 0 (0: off), got {self.grad_monitor_every!r}")
         if self.checkpoint_every < 0 or self.num_workers < 0 or self.max_nonfinite_steps < 0:
             raise ValueError("checkpoint_every, num_workers and max_nonfinite_steps: expected >= 0")
         if self.grad_clip is not None and not self.grad_clip > 0:

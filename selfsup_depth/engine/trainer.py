@@ -26,7 +26,6 @@ from typing import TYPE_CHECKING, Any
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
@@ -35,16 +34,18 @@ from selfsup_depth.engine.batch import prepare_batch
 from selfsup_depth.engine.checkpointing import CheckpointMixin, remove_stale_temporaries
 from selfsup_depth.engine.collapse import CollapseMonitor
 from selfsup_depth.engine.distributed import (
-    DistributedContext,
     ResumableSampler,
     any_rank,
     every_rank,
     init_distributed,
     shutdown,
+    wrap_for_ddp,
 )
 from selfsup_depth.engine.faults import NonFiniteGuard, SkippedFrames, global_grad_norm, non_finite_parameters
+from selfsup_depth.engine.gradients import LossGradientMonitor
 from selfsup_depth.engine.interrupts import StopRequest
-from selfsup_depth.engine.logs import CsvLog, Interval, open_tensorboard, progress_span
+from selfsup_depth.engine.logs import CsvLog, Interval, open_tensorboard, progress_postfix, progress_span
+from selfsup_depth.engine.rollback import CollapseResponse
 from selfsup_depth.engine.run_lock import run_lock
 from selfsup_depth.engine.seeding import epoch_seed, seed_everything, seed_worker
 from selfsup_depth.engine.settings import Position, TrainerConfig, TrainResult, Validate
@@ -114,6 +115,8 @@ class Trainer(CheckpointMixin):
         self.schedulers: dict[str, torch.optim.lr_scheduler.LRScheduler] = {}
         self.scalers: dict[str, torch.amp.GradScaler] = {}
         self.collapse_monitor = CollapseMonitor.for_recipe(recipe, self.config)
+        self.grad_monitor = LossGradientMonitor(self.config.grad_monitor_every)
+        self.collapse_response = CollapseResponse(self)
         self.guard, self.skipped = NonFiniteGuard(self.config, self._save), SkippedFrames()
 
     # -- set-up -------------------------------------------------------------------------------------
@@ -141,21 +144,6 @@ class Trainer(CheckpointMixin):
             )
             self.scalers[phase] = torch.amp.GradScaler(device.type, enabled=self.amp_dtype == torch.float16)
 
-    def _wrap(self, context: DistributedContext) -> nn.Module:
-        if not context.distributed:
-            return self.recipe
-        # DDP registers the parameters that require grad when it is built: every trained one (even if the
-        # current phase froze it) and no other (an untrained network, such as stereo-only training's pose
-        # network, would otherwise wait for gradients that never come).
-        trained = {id(param) for params in self.phase_params.values() for param in params}
-        for param in self.recipe.parameters():
-            param.requires_grad_(id(param) in trained)
-        find_unused = self.config.find_unused_parameters
-        if find_unused is None:
-            find_unused = len(self.recipe.phases) > 1
-        device_ids = [context.device.index] if context.device.type == "cuda" else None
-        return DistributedDataParallel(self.recipe, device_ids=device_ids, find_unused_parameters=find_unused)
-
     def _make_loader(self, dataset: Dataset, sampler: Any, batch_size: int, drop_last: bool) -> DataLoader:
         return DataLoader(
             dataset,
@@ -176,7 +164,7 @@ class Trainer(CheckpointMixin):
         """One iteration: every phase's forward, losses, finite check, backward and optimiser step."""
         recipe, device = self.recipe, self.context.device
         terms_per_phase: dict[str, dict[str, torch.Tensor]] = {}
-        depth: torch.Tensor | None = None
+        depth: dict[int, torch.Tensor] | None = None
         for phase in recipe.phases:
             optimiser, scaler, params = self.optimizers[phase], self.scalers[phase], self.phase_params[phase]
             recipe.train_phase(phase)
@@ -188,7 +176,7 @@ class Trainer(CheckpointMixin):
             )
             cause = ""
             try:
-                with autocast:
+                with autocast, self.grad_monitor.watch(recipe, position.global_step + 1, self.context.is_main) as disps:
                     outputs = self.model(batch, phase)
                     terms = recipe.losses(batch, outputs, phase)
             except NonFiniteError as err:  # a non-finite network output met a geometry check: a NaN loss
@@ -196,13 +184,14 @@ class Trainer(CheckpointMixin):
             if "total" not in terms:
                 raise ValueError(f"recipe.losses(..., {phase!r}) returned no 'total' term (got {sorted(terms)})")
             if isinstance(outputs, dict) and isinstance(outputs.get("depth"), dict) and 0 in outputs["depth"]:
-                depth = outputs["depth"][0].detach()  # the training targets' full-resolution depth
+                depth = {s: d.detach() for s, d in outputs["depth"].items()}  # the training targets' depth per scale
             total = terms["total"]
             if total.numel() != 1:
                 raise ValueError(f"recipe.losses(..., {phase!r})['total']: expected a scalar, got {tuple(total.shape)}")
             if not every_rank(bool(torch.isfinite(total).all()), self.context):
                 self.guard.non_finite("network output" if cause else "loss", phase, position, terms, batch, cause=cause)
                 continue
+            terms = {**terms, **self.grad_monitor.measure_phase(recipe, phase, terms, disps)} if disps else terms
             scaler.scale(total).backward()
             if scaler.is_enabled():
                 scaler.unscale_(optimiser)
@@ -221,7 +210,8 @@ class Trainer(CheckpointMixin):
             }
             terms_per_phase[phase]["grad_norm"] = grad_norm.detach()
         if depth is not None and self.context.is_main:  # the collapse detector logs a collapse's start
-            self.collapse_monitor.watch(position.global_step + 1, depth, batch.get("mask"))
+            event = self.collapse_monitor.watch(position.global_step + 1, depth, batch.get("mask"))
+            self.collapse_response.after_step(position.global_step + 1, event)  # on_collapse: warn, stop, rollback
             terms_per_phase["monitor"] = {k: torch.tensor(v) for k, v in self.collapse_monitor.last.items()}
         rates = {phase: float(scheduler.get_last_lr()[0]) for phase, scheduler in self.schedulers.items()}
         self.guard.end_step(position, rates, self.last_good, self.good_step)  # TrainingDiverged: N bad in a row
@@ -343,8 +333,9 @@ class Trainer(CheckpointMixin):
             remove_stale_temporaries(self.run_dir / "checkpoints")
         self.last_checkpoint, self.last_good, self.good_step = None, None, None  # by this call; the last on disk
         position = self._load(resume_path) if resume_path is not None else Position()
+        self.collapse_response.start(context)  # a resumed run's rollback factors; rollback needs one process
         self.skipped.add(getattr(self.train_dataset, "skipped_frames", None))  # left out when it was built
-        self.model = self._wrap(context)
+        self.model = wrap_for_ddp(self.recipe, self.phase_params, self.config.find_unused_parameters, context)
 
         sampler = ResumableSampler(
             self.train_dataset, num_replicas=context.world_size, rank=context.rank, shuffle=True, seed=config.seed
@@ -358,6 +349,10 @@ class Trainer(CheckpointMixin):
                 "(use a smaller batch_size or drop_last=False)"
             )
         self.val_loader = self._make_val_loader()
+        planned = (
+            epochs * steps_per_epoch if config.max_steps is None else min(epochs * steps_per_epoch, config.max_steps)
+        )
+        self.planned_steps = max(1, planned)  # what a recipe's schedules count from (`Recipe.set_progress`)
         if context.is_main:
             keep = position.global_step if resume_path is not None else None
             self.csv_log = CsvLog(self.run_dir / "log.csv", keep_until_step=keep)
@@ -440,6 +435,8 @@ class Trainer(CheckpointMixin):
         for batch in loader:
             batch = prepare_batch(batch, context.device, augment=True, non_blocking=True)
             self.skipped.add_batch(batch)  # frames a dataset with on_bad_frame="skip" skipped mid-run
+            if hasattr(self.recipe, "set_progress"):  # schedules of loss weights (e.g. M-DASS' da_schedule)
+                self.recipe.set_progress(position.global_step, self.planned_steps)
             terms = self._train_step(batch, position)
             self.last_terms = terms or self.last_terms
             position.step_in_epoch += 1
@@ -448,14 +445,12 @@ class Trainer(CheckpointMixin):
             bar.update(1)
             end_of_epoch = position.step_in_epoch >= steps_per_epoch
             signalled = any_rank(stop.requested, context)
+            collapsed = any_rank(self.collapse_response.stop_requested, context)  # on_collapse="stop"
             at_limit = config.max_steps is not None and position.global_step >= config.max_steps
             on_schedule = position.global_step % config.log_every == 0 or end_of_epoch
             if context.is_main and (on_schedule or signalled or at_limit):
                 row = self._log_row(position, interval)
-                postfix = {k: f"{v:.4g}" for k, v in row.items() if k.endswith("/total")}
-                if self.collapse_monitor.collapsed:
-                    postfix["collapse"] = self.collapse_monitor.events[-1].kind
-                bar.set_postfix(postfix, refresh=False)
+                bar.set_postfix(progress_postfix(row, self.collapse_monitor, self.grad_monitor, config), refresh=False)
             if on_schedule:
                 interval = Interval()
             if signalled:
@@ -465,8 +460,8 @@ class Trainer(CheckpointMixin):
                 break
             if end_of_epoch:
                 break
-            if at_limit:
-                stop_reason = "max_steps"
+            if at_limit or collapsed:
+                stop_reason = "collapse" if collapsed else "max_steps"
                 break
             if config.checkpoint_every and position.global_step % config.checkpoint_every == 0:
                 self._save(position)

@@ -25,7 +25,7 @@ from selfsup_depth.warp import warp_frame
 
 __all__ = ["NORMALISATIONS", "MaskedDepthL1", "masked_depth_l1", "source_depth_to_target"]
 
-NORMALISATIONS = ("none", "mean")
+NORMALISATIONS = ("none", "mean", "log")
 """`masked_depth_l1`'s ``normalise`` choices: the L1 in the depth unit, or divided by each image's mean pseudo-label."""
 
 
@@ -132,6 +132,12 @@ def masked_depth_l1(
     \(|D_t(p) - D'(p)| / \bar D'_b\), a scale-free L1. Self-supervised depth has no fixed scale, and
     in absolute units the term grows with whatever scale the network settles on.
 
+    With ``normalise="log"`` the L1 is taken between log depths, \(|\log D_t(p) - \log D'(p)|\)
+    (unitless; about the relative error \(|D_t - D'| / D'\) for small differences). Its gradient on
+    a sigmoid disparity's logit is at most the weight per pixel at *every* depth, where the plain
+    L1's is about \(D\) times that (\(\partial D / \partial x \approx -D(1 - \sigma)\)): far
+    pixels, and a depth scale in mm, then dominate it (see the M-DASS recipe page).
+
     Args:
         depth_pred: depth predicted from the masked target `(B, 1, H, W)`, in the dataset's unit.
         pseudo_label: depth predicted from the unmasked target `(B, 1, H, W)`, same unit; detached here.
@@ -141,8 +147,9 @@ def masked_depth_l1(
         T_src_from_tgt: `(B, 4, 4)` pose, required with `source_depth`.
         K_tgt: target pixel intrinsics `(B, 3, 3)` or `(3, 3)`, required with `source_depth`.
         K_src: source pixel intrinsics; `None` means `K_tgt`.
-        normalise: ``"none"`` (the L1 in the depth unit) or ``"mean"`` (each image's L1 divided by
-            the mean of its pseudo-label over the counted pixels: unitless).
+        normalise: ``"none"`` (the L1 in the depth unit), ``"mean"`` (each image's L1 divided by
+            the mean of its pseudo-label over the counted pixels: unitless) or ``"log"`` (the L1
+            of log depths: unitless, scale-free per pixel).
         eps: floor of the mask sum.
 
     Returns:
@@ -186,7 +193,10 @@ def masked_depth_l1(
         with torch.no_grad():
             target, valid = source_depth_to_target(source_depth, pseudo_label, T_src_from_tgt, K_tgt, K_src)
         target, mask = target.to(depth_pred.dtype), mask * valid.to(mask.dtype)
-    error = (depth_pred - target).abs()
+    if normalise == "log":  # |log D - log D'|: scale-free at every pixel (masked pixels may hold 0: floored)
+        error = (depth_pred.clamp_min(eps).log() - target.clamp_min(eps).log()).abs()
+    else:
+        error = (depth_pred - target).abs()
     if normalise == "mean":
         weights = mask.to(target.dtype).expand_as(target)
         counted = weights.sum(dim=(1, 2, 3), keepdim=True)
@@ -200,7 +210,7 @@ class MaskedDepthL1(nn.Module):
 
     Args:
         eps: floor of the mask sum.
-        normalise: ``"none"`` or ``"mean"`` (see :func:`masked_depth_l1`), keyword only.
+        normalise: ``"none"``, ``"mean"`` or ``"log"`` (see :func:`masked_depth_l1`), keyword only.
 
     Examples:
         >>> loss = MaskedDepthL1()

@@ -80,6 +80,19 @@ class MaskAugmentationConfig:
             (otherwise separate passes, each normalised by its own batch: then a flat, saturated
             disparity is the cheapest way to make them agree, and on the synthetic demo the depth
             collapsed to it).
+        da_schedule: the factor on ``da_weight`` over the run (`da_schedule_factor`): ``"constant"``
+            (the default: the paper states no schedule), ``"jdacs"`` (JDACS' growing weight, 1/16
+            doubled at 10, 20, 30 and 40 % of the run) or ``"ramp"`` (0, then linear up over
+            ``da_ramp``).
+        da_ramp: ``(start, end)`` fractions of the run of the ``"ramp"`` schedule.
+        da_scales: the output scales Eq. 2 is averaged over: ``"finest"`` (the default: the
+            full-resolution depth only, as Eq. 5 and JDACS' single-scale augmentation loss) or
+            ``"all"`` (every scale of the recipe, as its photometric term; JDACS-ms). With
+            ``"all"`` M-DASS collapsed on the sinus clip in every seed: at the coarse scales, whose
+            receptive field covers the whole frame, the rectangle changes every output pixel, so
+            the cheapest way to agree with the pseudo-label is to stop following the image; those
+            heads split to both depth caps, and, Eq. 2 being an L1 in depth units, their far pixels
+            then drew 10-25 times the photometric term's gradient (the M-DASS recipe page).
     """
 
     use_mask_augmentation: bool = True
@@ -90,6 +103,9 @@ class MaskAugmentationConfig:
     da_pseudo_label: str = "warped_source"
     da_normalise: str = "none"
     da_joint_forward: bool = True
+    da_schedule: str = "constant"
+    da_ramp: tuple[float, float] = (0.0, 0.5)
+    da_scales: str = "finest"
 
 
 @dataclasses.dataclass
@@ -190,6 +206,42 @@ class AddOn:
         """The weight of each of `loss_terms` in the total."""
         return {}
 
+    def schedule(self, config: Any, progress: float) -> dict[str, float]:
+        """Factors on `loss_weights` at `progress` (the run's fraction done, in [0, 1]); {}: none."""
+        return {}
+
+
+DA_SCHEDULES = ("constant", "jdacs", "ramp")
+"""Eq. 2 weight schedules (`da_schedule_factor`)."""
+
+_JDACS_MILESTONES = (0.1, 0.2, 0.3, 0.4)
+"""JDACS doubles its augmentation weight at epochs 2, 4, 6 and 8; at M-DASS' 20 epochs, these fractions."""
+
+
+def da_schedule_factor(schedule: str, progress: float, ramp: tuple[float, float] = (0.0, 0.5)) -> float:
+    """The factor on ``da_weight`` at `progress` (the fraction of the run done, in [0, 1]).
+
+    - ``"constant"``: 1 throughout (Eq. 2 at its full weight from the first step);
+    - ``"jdacs"``: JDACS' growing weight, doubled four times: 1/16 at the start, then x2 at 10, 20,
+      30 and 40 % of the run (its epochs 2, 4, 6, 8 of 20), 1 from there on;
+    - ``"ramp"``: 0 until ``ramp[0]``, then linear up to 1 at ``ramp[1]`` (a warm-up).
+
+    Examples:
+        >>> [da_schedule_factor("jdacs", p) for p in (0.0, 0.15, 0.45)]
+        [0.0625, 0.125, 1.0]
+        >>> [da_schedule_factor("ramp", p, (0.2, 0.6)) for p in (0.1, 0.4, 0.9)]
+        [0.0, 0.5, 1.0]
+    """
+    check_choice(schedule, DA_SCHEDULES, "da_schedule")
+    if schedule == "jdacs":
+        return 2.0 ** (sum(progress >= m for m in _JDACS_MILESTONES) - len(_JDACS_MILESTONES))
+    if schedule == "ramp":
+        start, end = ramp
+        if progress <= start:
+            return 0.0
+        return 1.0 if progress >= end else (progress - start) / (end - start)
+    return 1.0
+
 
 def _seeded_generator() -> torch.Generator:
     seed = int(torch.randint(0, 2**62, (1,)).item())
@@ -250,6 +302,11 @@ class MaskAugmentation(AddOn):
         super().check_config(config)
         check_choice(config.da_pseudo_label, tuple(cls.PSEUDO_LABELS), "da_pseudo_label")
         check_choice(config.da_normalise, NORMALISATIONS, "da_normalise")
+        check_choice(config.da_schedule, DA_SCHEDULES, "da_schedule")
+        check_choice(config.da_scales, ("all", "finest"), "da_scales")
+        start, end = config.da_ramp
+        if not 0 <= start < end <= 1:
+            raise ValueError(f"da_ramp: expected (start, end) with 0 <= start < end <= 1, got {tuple(config.da_ramp)}")
 
     def joint_depth_images(
         self, recipe: DepthPoseRecipe, batch: dict[str, Any], outputs: dict[str, Any]
@@ -336,7 +393,8 @@ class MaskAugmentation(AddOn):
     def loss_terms(
         self, recipe: DepthPoseRecipe, batch: dict[str, Any], outputs: dict[str, Any]
     ) -> dict[str, torch.Tensor]:
-        """Eq. 2 (mean over the scales) and Eq. 3 (each scale against the area-resized masked image, / 2^s)."""
+        """Eq. 2 (mean over ``da_scales``: the finest only by default) and Eq. 3 (each scale against the
+        area-resized masked image, / 2^s)."""
         scales = recipe.config.scales
         eq2 = getattr(self, self.PSEUDO_LABELS[self.config.da_pseudo_label])
 
@@ -345,13 +403,18 @@ class MaskAugmentation(AddOn):
             image = F.interpolate(outputs["masked_target"], size=disp.shape[-2:], mode="area")
             return recipe.smoothness(disp, image, batch) / 2**s
 
+        eq2_scales = scales if self.config.da_scales == "all" else (min(scales),)
         return {
-            "mask_depth": mean_over(scales, lambda s: eq2(recipe, batch, outputs, s)),
+            "mask_depth": mean_over(eq2_scales, lambda s: eq2(recipe, batch, outputs, s)),
             "mask_smoothness": mean_over(scales, eq3),
         }
 
     def loss_weights(self, config: Any) -> dict[str, float]:
         return {"mask_depth": config.da_weight, "mask_smoothness": config.disparity_smoothness}
+
+    def schedule(self, config: Any, progress: float) -> dict[str, float]:
+        """Eq. 2's weight factor at `progress` (`da_schedule_factor`); Eq. 3's weight is not scheduled."""
+        return {"mask_depth": da_schedule_factor(config.da_schedule, progress, config.da_ramp)}
 
 
 class SemanticConsistency(AddOn):

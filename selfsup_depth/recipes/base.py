@@ -146,6 +146,10 @@ class Recipe(nn.Module):
     def __init__(self, config: RecipeConfig) -> None:
         super().__init__()
         self.config = config
+        self.progress = 1.0
+        """Where training stands, in [0, 1] (`set_progress`); 1 outside training, so schedules end at full weight."""
+        self.term_scales: dict[str, float] = {}
+        """Factors on named terms' weights (a collapse rollback's; saved in the trainer's checkpoints)."""
         for addon_class in self.addon_classes:
             addon_class.check_config(config)
         self.addons: tuple[AddOn, ...] = tuple(cls(config) for cls in self.addon_classes if cls.enabled(config))
@@ -185,14 +189,31 @@ class Recipe(nn.Module):
         is `weighted_total` of all of them with `loss_weights` and the add-ons' weights.
         """
         terms = self.loss_terms(batch, outputs, phase)
-        weights = dict(self.loss_weights(phase))
         for addon in self.addons:
             if phase == addon.phase:
                 # The add-ons' hooks are written for a DepthPoseRecipe: the recipes that take add-ons are one.
                 terms.update(addon.loss_terms(cast("DepthPoseRecipe", self), batch, outputs))
-                weights.update(addon.loss_weights(self.config))
-        terms["total"] = weighted_total(terms, weights)
+        terms["total"] = weighted_total(terms, self.total_weights(phase))
         return terms
+
+    def total_weights(self, phase: str = "main") -> dict[str, float]:
+        """The weight of every term in the total of `phase` at the current `progress`.
+
+        `loss_weights`, then the add-ons' (in that phase), each add-on's weights times its schedule
+        (`AddOn.schedule`, e.g. M-DASS' ``da_schedule``), then times `term_scales` (the weights a
+        collapse rollback turned down; 1 for every other term).
+        """
+        weights = dict(self.loss_weights(phase))
+        for addon in self.addons:
+            if phase == addon.phase:
+                factors = addon.schedule(self.config, self.progress)
+                weights.update({k: w * factors.get(k, 1.0) for k, w in addon.loss_weights(self.config).items()})
+        return {k: w * self.term_scales.get(k, 1.0) for k, w in weights.items()}
+
+    def set_progress(self, step: int, total: int) -> None:
+        """Tell the recipe where training stands: `progress` = ``step / total`` in [0, 1] (the
+        `Trainer` calls it before every step, with the run's planned number of steps)."""
+        self.progress = min(max(step / max(total, 1), 0.0), 1.0)
 
     def phase_parameters(self, phase: str) -> list[nn.Parameter]:
         """The parameters the optimiser of `phase` trains (frozen networks are left out)."""
