@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +20,7 @@ from selfsup_depth.engine.collapse import CollapseMonitor, image_dependence, rim
 from selfsup_depth.engine.gradients import LossGradientMonitor, term_gradient_stats
 from selfsup_depth.engine.rollback import term_scales_of
 from selfsup_depth.recipes import create_recipe
-from selfsup_depth.recipes.addons import da_schedule_factor
+from selfsup_depth.recipes.schedules import da_schedule_factor
 
 
 def _sigmoid_net() -> nn.Module:
@@ -78,6 +80,13 @@ def test_trainer_logs_each_terms_gradient_for_an_mdass_recipe(tmp_path):
         assert float(rows[1][f"main/grad_logit/{term}"]) > 0
         assert -1 <= float(rows[1][f"main/level/{term}"]) <= 1
     assert "flow/grad/registration" not in rows[1]  # the flow phase does not train depth
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    import loss_gradients
+
+    text = loss_gradients.table(rows)
+    lines = text.splitlines()
+    assert len(lines) == 3 and lines[2].startswith("| 2 |")  # the header, its rule, the one measured step
+    assert "`mask_depth`" in lines[0] and f"{float(rows[1]['main/grad_logit/mask_depth']):.1e}" in lines[2]
 
 
 def test_eq2_in_depth_units_sends_a_gradient_that_grows_with_depth_and_the_log_form_does_not():

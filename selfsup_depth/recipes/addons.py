@@ -46,6 +46,7 @@ from selfsup_depth.losses.depth import NORMALISATIONS, masked_depth_l1
 from selfsup_depth.networks import VGGFeatures, load_pretrained
 from selfsup_depth.recipes.base import initial_weights_skipped
 from selfsup_depth.recipes.depth_pose import mean_over
+from selfsup_depth.recipes.schedules import DA_SCHEDULES, da_schedule_factor
 from selfsup_depth.segmentation import NMFClusterer, upsample_segmentation
 
 if TYPE_CHECKING:
@@ -209,38 +210,6 @@ class AddOn:
     def schedule(self, config: Any, progress: float) -> dict[str, float]:
         """Factors on `loss_weights` at `progress` (the run's fraction done, in [0, 1]); {}: none."""
         return {}
-
-
-DA_SCHEDULES = ("constant", "jdacs", "ramp")
-"""Eq. 2 weight schedules (`da_schedule_factor`)."""
-
-_JDACS_MILESTONES = (0.1, 0.2, 0.3, 0.4)
-"""JDACS doubles its augmentation weight at epochs 2, 4, 6 and 8; at M-DASS' 20 epochs, these fractions."""
-
-
-def da_schedule_factor(schedule: str, progress: float, ramp: tuple[float, float] = (0.0, 0.5)) -> float:
-    """The factor on ``da_weight`` at `progress` (the fraction of the run done, in [0, 1]).
-
-    - ``"constant"``: 1 throughout (Eq. 2 at its full weight from the first step);
-    - ``"jdacs"``: JDACS' growing weight, doubled four times: 1/16 at the start, then x2 at 10, 20,
-      30 and 40 % of the run (its epochs 2, 4, 6, 8 of 20), 1 from there on;
-    - ``"ramp"``: 0 until ``ramp[0]``, then linear up to 1 at ``ramp[1]`` (a warm-up).
-
-    Examples:
-        >>> [da_schedule_factor("jdacs", p) for p in (0.0, 0.15, 0.45)]
-        [0.0625, 0.125, 1.0]
-        >>> [da_schedule_factor("ramp", p, (0.2, 0.6)) for p in (0.1, 0.4, 0.9)]
-        [0.0, 0.5, 1.0]
-    """
-    check_choice(schedule, DA_SCHEDULES, "da_schedule")
-    if schedule == "jdacs":
-        return 2.0 ** (sum(progress >= m for m in _JDACS_MILESTONES) - len(_JDACS_MILESTONES))
-    if schedule == "ramp":
-        start, end = ramp
-        if progress <= start:
-            return 0.0
-        return 1.0 if progress >= end else (progress - start) / (end - start)
-    return 1.0
 
 
 def _seeded_generator() -> torch.Generator:
