@@ -62,7 +62,8 @@ def eq2_outputs(lumen, masked_depth, keep=None, sources=(-1, 1)):
     }
 
 
-def lumen_recipe(frame_ids=(0, -1, 1)):
+def lumen_recipe(frame_ids=(0, -1, 1), da_normalise="none"):
+    """An M-DASS recipe with Eq. 2 in depth units by default (as printed), so that costs read in mm."""
     return create_recipe(
         "mdass",
         overrides={
@@ -72,6 +73,7 @@ def lumen_recipe(frame_ids=(0, -1, 1)):
             "frame_ids": frame_ids,
             "use_semantic": False,
             "encoder_weights": "none",
+            "da_normalise": da_normalise,
         },
     )
 
@@ -85,6 +87,13 @@ def test_the_recipe_s_eq2_with_ground_truth_is_near_zero(lumen):
     assert eq2(eq2_outputs(lumen, depth)) < 0.01 * float(depth.median())
     # A masked prediction 10 % too far costs about 10 % of the depth over the pixels counted.
     assert eq2(eq2_outputs(lumen, 1.1 * depth)) == pytest.approx(0.1 * float(depth.mean()), rel=0.1)
+
+    # The default, scale-invariant Eq. 2: zero with the truth and with the truth 10 % too far
+    # everywhere (a level it leaves free), not zero for a wrong shape.
+    invariant = lumen_recipe(da_normalise="scale_invariant").addon("mask_augmentation")
+    eq2_si = lambda outputs: float(invariant._warped_source_mask_depth(recipe, batch, outputs, 0))  # noqa: E731
+    assert eq2_si(eq2_outputs(lumen, depth)) < 0.01 and eq2_si(eq2_outputs(lumen, 1.1 * depth)) < 0.01
+    assert eq2_si(eq2_outputs(lumen, depth**1.2)) > 0.05
 
     # Pixels outside M_t never count: wrong values there change nothing.
     keep = torch.ones_like(depth)

@@ -25,7 +25,7 @@ from selfsup_depth.warp import warp_frame
 
 __all__ = ["NORMALISATIONS", "MaskedDepthL1", "masked_depth_l1", "source_depth_to_target"]
 
-NORMALISATIONS = ("none", "mean", "log")
+NORMALISATIONS = ("none", "mean", "log", "scale_invariant")
 """`masked_depth_l1`'s ``normalise`` choices: the L1 in the depth unit, or divided by each image's mean pseudo-label."""
 
 
@@ -138,6 +138,13 @@ def masked_depth_l1(
     L1's is about \(D\) times that (\(\partial D / \partial x \approx -D(1 - \sigma)\)): far
     pixels, and a depth scale in mm, then dominate it (see the M-DASS recipe page).
 
+    With ``normalise="scale_invariant"`` each image's mean log depth over the counted pixels is
+    removed from both maps before the log L1 (the shift-invariant log error of Eigen et al., NeurIPS
+    2014, as an L1): the term compares the *shape* of the two maps and cannot move the level of
+    the prediction. Its gradient on the log depth sums to zero over each image, so a pseudo-label
+    that is nearer or farther overall (monocular depth has no fixed scale) no longer drags the whole
+    map towards a depth cap.
+
     Args:
         depth_pred: depth predicted from the masked target `(B, 1, H, W)`, in the dataset's unit.
         pseudo_label: depth predicted from the unmasked target `(B, 1, H, W)`, same unit; detached here.
@@ -148,8 +155,9 @@ def masked_depth_l1(
         K_tgt: target pixel intrinsics `(B, 3, 3)` or `(3, 3)`, required with `source_depth`.
         K_src: source pixel intrinsics; `None` means `K_tgt`.
         normalise: ``"none"`` (the L1 in the depth unit), ``"mean"`` (each image's L1 divided by
-            the mean of its pseudo-label over the counted pixels: unitless) or ``"log"`` (the L1
-            of log depths: unitless, scale-free per pixel).
+            the mean of its pseudo-label over the counted pixels: unitless), ``"log"`` (the L1
+            of log depths: unitless, scale-free per pixel) or ``"scale_invariant"`` (the L1 of log
+            depths, each image's mean log depth removed: unitless, blind to the level).
         eps: floor of the mask sum.
 
     Returns:
@@ -193,8 +201,17 @@ def masked_depth_l1(
         with torch.no_grad():
             target, valid = source_depth_to_target(source_depth, pseudo_label, T_src_from_tgt, K_tgt, K_src)
         target, mask = target.to(depth_pred.dtype), mask * valid.to(mask.dtype)
-    if normalise == "log":  # |log D - log D'|: scale-free at every pixel (masked pixels may hold 0: floored)
-        error = (depth_pred.clamp_min(eps).log() - target.clamp_min(eps).log()).abs()
+    if normalise in ("log", "scale_invariant"):  # masked-out pixels may hold 0: floored before the log
+        log_pred, log_target = depth_pred.clamp_min(eps).log(), target.clamp_min(eps).log()
+        if normalise == "scale_invariant":  # each image's mean log depth over the counted pixels removed
+            weights = mask.to(log_pred.dtype).expand_as(log_pred)
+            counted = weights.sum(dim=(1, 2, 3), keepdim=True).clamp_min(eps)
+            log_pred = log_pred - (log_pred * weights).sum(dim=(1, 2, 3), keepdim=True) / counted
+            log_target = (
+                log_target
+                - (torch.where(weights > 0, log_target, 0.0) * weights).sum(dim=(1, 2, 3), keepdim=True) / counted
+            )
+        error = (log_pred - log_target).abs()
     else:
         error = (depth_pred - target).abs()
     if normalise == "mean":
@@ -210,7 +227,8 @@ class MaskedDepthL1(nn.Module):
 
     Args:
         eps: floor of the mask sum.
-        normalise: ``"none"``, ``"mean"`` or ``"log"`` (see :func:`masked_depth_l1`), keyword only.
+        normalise: ``"none"``, ``"mean"``, ``"log"`` or ``"scale_invariant"`` (see
+            :func:`masked_depth_l1`), keyword only.
 
     Examples:
         >>> loss = MaskedDepthL1()

@@ -71,10 +71,13 @@ class MaskAugmentationConfig:
             target view with the predicted pose (\(D'_s\)), over \(M_t\) and the pixels that
             source sees, averaged over the sources; ``"unmasked"`` (JDACS' choice): the unmasked
             target's prediction at the same scale. Both are detached.
-        da_normalise: ``"none"`` (the default): the Eq. 2 L1 in the depth unit, as the equation is
-            printed; ``"mean"``: each image's L1 divided by the mean of its pseudo-label (scale-free;
-            the paper gives neither the unit nor the weight of Eq. 2, and in absolute units the term
-            grows with the depth scale that self-supervision leaves free). See `losses.masked_depth_l1`.
+        da_normalise: how Eq. 2 compares the two depth maps (`losses.masked_depth_l1`):
+            ``"scale_invariant"`` (the default): the L1 of log depths with each image's mean log
+            depth removed, blind to the depth's level and unit; ``"none"``: the L1 of depths, as the
+            equation is printed; ``"mean"``: each image's L1 over its pseudo-label's mean;
+            ``"log"``: the L1 of log depths. As printed (with ``da_scales="all"``) M-DASS collapsed
+            on real frames in every seed; ``"none"`` and ``"log"`` collapsed on the finest scale too
+            (far pixels pull D times harder; a constant push of the level): the M-DASS recipe page.
         da_joint_forward: run the unmasked and the masked target (and, for ``"warped_source"``, the
             source frames whose depths make \(D'_s\)) through DepthNet as one batch, so that batch
             normalisation normalises the prediction and its pseudo-label with the same statistics
@@ -102,7 +105,7 @@ class MaskAugmentationConfig:
     mask_fill: str = "constant"
     da_weight: float = 0.01
     da_pseudo_label: str = "warped_source"
-    da_normalise: str = "none"
+    da_normalise: str = "scale_invariant"
     da_joint_forward: bool = True
     da_schedule: str = "constant"
     da_ramp: tuple[float, float] = (0.0, 0.5)

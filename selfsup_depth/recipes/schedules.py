@@ -29,7 +29,7 @@ def da_schedule_factor(schedule: str, progress: float, ramp: tuple[float, float]
     Examples:
         >>> [da_schedule_factor("jdacs", p) for p in (0.0, 0.15, 0.45)]
         [0.0625, 0.125, 1.0]
-        >>> [da_schedule_factor("ramp", p, (0.2, 0.6)) for p in (0.1, 0.4, 0.9)]
+        >>> [round(da_schedule_factor("ramp", p, (0.2, 0.6)), 6) for p in (0.1, 0.4, 0.9)]
         [0.0, 0.5, 1.0]
     """
     check_choice(schedule, DA_SCHEDULES, "da_schedule")
