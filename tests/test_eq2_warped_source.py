@@ -131,7 +131,7 @@ def test_the_eq2_gradient_reaches_only_the_masked_target_branch():
         "mdass",
         overrides={
             "height": 64, "width": 64, "scales": (0, 1), "use_semantic": False, "encoder_weights": "none",
-            "da_scales": "all",  # every scale's masked depth gets Eq. 2's gradient (the default: the finest only)
+            "da_scales": "all",  # the default, stated: every scale's masked depth gets Eq. 2's gradient
         },
     )  # fmt: skip
     recipe.train_phase("main")
@@ -175,13 +175,15 @@ def test_the_paper_s_pseudo_label_differs_from_the_unmasked_variant():
     assert values["warped_source"] != pytest.approx(values["unmasked"], rel=1e-3)
 
 
-def test_eq2_reaches_only_the_finest_scale_by_default():
+def test_eq2_with_da_scales_finest_reaches_only_the_full_resolution_depth():
     torch.manual_seed(0)
     recipe = create_recipe(
         "mdass",
-        overrides={"height": 64, "width": 64, "scales": (0, 1), "use_semantic": False, "encoder_weights": "none"},
-    )
-    assert recipe.config.da_scales == "finest"
+        overrides={
+            "height": 64, "width": 64, "scales": (0, 1), "use_semantic": False, "encoder_weights": "none",
+            "da_scales": "finest",
+        },
+    )  # fmt: skip
     recipe.train_phase("main")
     batch = synthetic_batch()
     outputs = recipe(batch, "main")

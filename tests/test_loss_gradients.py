@@ -164,10 +164,10 @@ def _collapsing_monodepth2(tmp_path, on_collapse: str, steps: int = 16):
     recipe = create_recipe("monodepth2", overrides={**TINY, "batch_size": 2, "learning_rate": 1e-6})
     SaturatesAt(recipe, step=13)
     config = TrainerConfig(
-        run_dir=str(tmp_path / on_collapse), epochs=20, max_steps=steps, num_workers=0, progress=False,
+        run_dir=str(tmp_path / on_collapse), epochs=1, max_steps=steps, num_workers=0, progress=False,
         log_every=1, grad_monitor_every=1, on_collapse=on_collapse, rollback_every=5, collapse_dependence=0.0,
     )  # fmt: skip
-    return recipe, train(recipe, BatchDataset(4), config)
+    return recipe, train(recipe, BatchDataset(2 * steps), config)  # one epoch: one checkpoint
 
 
 def test_on_collapse_stop_ends_the_run_at_the_collapse(tmp_path):

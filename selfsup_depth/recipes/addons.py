@@ -72,12 +72,11 @@ class MaskAugmentationConfig:
             source sees, averaged over the sources; ``"unmasked"`` (JDACS' choice): the unmasked
             target's prediction at the same scale. Both are detached.
         da_normalise: how Eq. 2 compares the two depth maps (`losses.masked_depth_l1`):
-            ``"scale_invariant"`` (the default): the L1 of log depths with each image's mean log
-            depth removed, blind to the depth's level and unit; ``"none"``: the L1 of depths, as the
-            equation is printed; ``"mean"``: each image's L1 over its pseudo-label's mean;
-            ``"log"``: the L1 of log depths. As printed (with ``da_scales="all"``) M-DASS collapsed
-            on real frames in every seed; ``"none"`` and ``"log"`` collapsed on the finest scale too
-            (far pixels pull D times harder; a constant push of the level): the M-DASS recipe page.
+            ``"none"`` (the default): the L1 of depths, as the equation is printed; ``"mean"``: each
+            image's L1 over its pseudo-label's mean; ``"log"``: the L1 of log depths (a logit
+            gradient at most the weight at every depth); ``"scale_invariant"``: the L1 of log depths
+            with each image's mean log depth removed, blind to the depth's level and unit. Each
+            measured on real frames on the M-DASS recipe page; none has yet been shown to learn there.
         da_joint_forward: run the unmasked and the masked target (and, for ``"warped_source"``, the
             source frames whose depths make \(D'_s\)) through DepthNet as one batch, so that batch
             normalisation normalises the prediction and its pseudo-label with the same statistics
@@ -89,14 +88,11 @@ class MaskAugmentationConfig:
             doubled at 10, 20, 30 and 40 % of the run) or ``"ramp"`` (0, then linear up over
             ``da_ramp``).
         da_ramp: ``(start, end)`` fractions of the run of the ``"ramp"`` schedule.
-        da_scales: the output scales Eq. 2 is averaged over: ``"finest"`` (the default: the
-            full-resolution depth only, as Eq. 5 and JDACS' single-scale augmentation loss) or
-            ``"all"`` (every scale of the recipe, as its photometric term; JDACS-ms). With
-            ``"all"`` M-DASS collapsed on the sinus clip in every seed: at the coarse scales, whose
-            receptive field covers the whole frame, the rectangle changes every output pixel, so
-            the cheapest way to agree with the pseudo-label is to stop following the image; those
-            heads split to both depth caps, and, Eq. 2 being an L1 in depth units, their far pixels
-            then drew 10-25 times the photometric term's gradient (the M-DASS recipe page).
+        da_scales: the output scales Eq. 2 is averaged over: ``"all"`` (the default: every scale of
+            the recipe, as its photometric term; JDACS-ms) or ``"finest"`` (the full-resolution depth
+            only, as Eq. 5 and JDACS' single-scale augmentation loss). With ``"all"`` the coarse heads,
+            whose receptive field covers the frame, stop following the image to agree with the
+            pseudo-label and split to both depth caps on real frames (the M-DASS recipe page).
     """
 
     use_mask_augmentation: bool = True
@@ -105,11 +101,11 @@ class MaskAugmentationConfig:
     mask_fill: str = "constant"
     da_weight: float = 0.01
     da_pseudo_label: str = "warped_source"
-    da_normalise: str = "scale_invariant"
+    da_normalise: str = "none"
     da_joint_forward: bool = True
     da_schedule: str = "constant"
     da_ramp: tuple[float, float] = (0.0, 0.5)
-    da_scales: str = "finest"
+    da_scales: str = "all"
 
 
 @dataclasses.dataclass
@@ -365,7 +361,7 @@ class MaskAugmentation(AddOn):
     def loss_terms(
         self, recipe: DepthPoseRecipe, batch: dict[str, Any], outputs: dict[str, Any]
     ) -> dict[str, torch.Tensor]:
-        """Eq. 2 (mean over ``da_scales``: the finest only by default) and Eq. 3 (each scale against the
+        """Eq. 2 (mean over ``da_scales``: every scale by default) and Eq. 3 (each scale against the
         area-resized masked image, / 2^s)."""
         scales = recipe.config.scales
         eq2 = getattr(self, self.PSEUDO_LABELS[self.config.da_pseudo_label])

@@ -90,6 +90,7 @@ class AFSfMLearnerConfig(DepthNetworkConfig, DepthPoseConfig):
     encoder_weights: str | None = "imagenet"
     position_weights: str | None = None
     mask_source_border: bool = True
+    automask: bool = False
 
 
 class AFSfMLearner(DepthPoseRecipe):
@@ -301,7 +302,14 @@ class AFSfMLearner(DepthPoseRecipe):
 
         def reprojection(s: int, f: int) -> torch.Tensor:
             error = photometric_error(outputs["warped"][s][f], outputs["calibrated"][f][s], ssim_window=cfg.ssim_window)
-            return masked_mean(error, self.reprojection_mask(outputs, s, f, batch))
+            mask = self.reprojection_mask(outputs, s, f, batch)
+            if cfg.automask:  # Monodepth2's auto-mask, per source: leave out what standing still explains better
+                with torch.no_grad():
+                    still = photometric_error(
+                        batch["color"][f][0], outputs["calibrated"][f][s], ssim_window=cfg.ssim_window
+                    )
+                mask = mask * (error.detach() < still).to(mask.dtype)
+            return masked_mean(error, mask)
 
         def occlusion(f: int) -> torch.Tensor:  # the flow occlusion mask inside the image mask
             return self.image_mask(batch, tuple(target.shape[-2:]), outputs["occlusion"][f])

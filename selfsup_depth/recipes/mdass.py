@@ -23,10 +23,9 @@ Choices the paper leaves open (each a config field, documented on the recipe pag
   moved into the target camera and sampled at the Eq. 1 correspondences of the unmasked target's
   detached depth; the two sources' terms are averaged. JDACS' pseudo-label, the unmasked target's
   own prediction, is the variant ``da_pseudo_label="unmasked"``;
-- Eq. 2 is an L1 of log depths with each image's mean log depth removed (``da_normalise =
-  "scale_invariant"``), on the full-resolution depth only (``da_scales = "finest"``), averaged over
-  the keep mask and weighted ``da_weight = 0.01``: as printed (an L1 of depths over every scale) it
-  collapsed on real frames in every seed (the M-DASS recipe page says why);
+- Eq. 2 is an L1 on depth in mm averaged over the keep mask and over the scales, weighted
+  ``da_weight = 0.01``; ``da_scales``, ``da_normalise`` and ``da_schedule`` switch to the variants
+  measured on real frames, where Eq. 2 as printed collapses (the M-DASS recipe page says why);
 - VGG-19 features up to relu5_4 of the frames downsampled by ``vgg_downsample = 2`` (at 256x320 the
   NMF sees 8x10 cells per view), and Eq. 5 on the full-resolution depth (scale 0) only, weighted
   ``ss_weight = 0.01`` (JDACS' weight for the same loss);
