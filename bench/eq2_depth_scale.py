@@ -1,7 +1,7 @@
 """Eq. 2's gradient against the photometric term's at the depth scales the library serves.
 
-M-DASS ID-2 (AF-SfMLearner + DA), random initialisation, on rendered lumen frames (the demo's
-renderer, depths in mm): for each depth range of the recipe and each form of Eq. 2, the ratio of
+M-DASS ID-2 (AF-SfMLearner + DA, ``da_scales="finest"``), random initialisation, on rendered lumen
+frames (the demo's renderer, depths in mm): for each depth range of the recipe and each form of Eq. 2, the ratio of
 Eq. 2's logit gradient to the photometric term's, measured by the engine's gradient monitor
 (`selfsup_depth.engine.gradients`) on a few training batches at the start of training (median over
 the batches). The depth range sets where a new network's depth sits (its sigmoid starts near 0.5):
@@ -34,7 +34,7 @@ def measure(depth_range: tuple[float, float], normalise: str, batches: int, size
         "height": size[0], "width": size[1], "encoder_weights": "none", "min_depth": depth_range[0],
         "max_depth": depth_range[1], "da_normalise": normalise,
     }  # fmt: skip
-    recipe = create_recipe("mdass", preset="2", overrides=overrides)
+    recipe = create_recipe("mdass", preset="2", overrides={**overrides, "da_scales": "finest"})
     data = SyntheticTrainingDataset(2, 12, size, num_scales=len(recipe.config.scales), seed=0)
     monitor, ratios, depths = LossGradientMonitor(every=1), [], []
     recipe.train_phase("main")
@@ -46,7 +46,7 @@ def measure(depth_range: tuple[float, float], normalise: str, batches: int, size
             terms = recipe.losses(batch, out, "main")
         stats = monitor.measure(terms, recipe.total_weights("main"), outputs)
         ratios.append(stats["grad_logit/mask_depth"] / stats["grad_logit/reprojection"])
-        depths.append(float(out["depth"][0].median()))
+        depths.append(float(out["depth"][0].detach().median()))
     return {"ratio": statistics.median(ratios), "depth": statistics.median(depths)}
 
 
