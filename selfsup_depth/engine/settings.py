@@ -70,7 +70,8 @@ class TrainerConfig:
         grad_monitor_every: every this many steps, log each weighted loss term's gradient on the depth
             network's disparity output (`selfsup_depth.engine.gradients`: ``grad/``, ``grad_logit/``
             and ``level/`` columns per term in ``log.csv``); 0: off. The default, 10, is ``log_every``'s,
-            so that every log row carries one measurement (it costs a few per cent of those steps).
+            so that every log row carries one measurement (a measured M-DASS step costs about 15 %
+            more, 1.5 % of the run: ``bench/grad_monitor_cost.py``).
         grad_monitor_in_progress: show the term with the largest logit gradient in the progress bar.
     """
 
