@@ -145,11 +145,12 @@ def test_rim_ratio_is_large_for_a_far_rim_and_near_interior():
 
 
 def test_detector_reports_a_split_map_and_an_image_ignoring_one_at_their_scale():
-    monitor = CollapseMonitor(0.1, 150.0)
+    monitor = CollapseMonitor(0.1, 150.0, scales="all")
     ramp = torch.linspace(0.5, 5, 64).reshape(1, 1, 8, 8)
     healthy = torch.cat([ramp, ramp.transpose(-1, -2)])
     split = healthy.clone()
     split[:, :, :3] = 0.1  # 3/8 of the rows piled at min_depth: the split failure
+    assert CollapseMonitor(0.1, 150.0).update(7, {0: healthy, 3: split}) is None  # the default: scale 0 only
     event = monitor.update(7, {0: healthy, 3: split})
     assert (event.step, event.kind, event.scale) == (7, "split", 3)
     assert event.cap_fraction == pytest.approx(3 / 8) and "scale 3" in event.message()

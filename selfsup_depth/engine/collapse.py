@@ -19,13 +19,13 @@ The `CollapseMonitor` watches the depth the recipe predicts for the training tar
   the interior's) is measured beside it.
 - **image ignored**: with two or more images in the batch, the share of the per-image log-depth
   pattern that differs between the images, `image_dependence`. A network that outputs the same
-  map whatever it sees has a share of 0; on the sinus clip (similar frames, 128x160) learning runs
-  measured 0.014-0.075 and M-DASS' collapsing run 0.000 at its coarsest scale from step 30, 40
-  steps before its full-resolution map turned flat. Below ``dependence_threshold`` (default 1e-3)
-  the depth is called image-ignored.
+  map whatever it sees has a share of 0; on the sinus clip (similar frames, 128x160) the
+  full-resolution maps of learning runs measured 0.014-0.075 (0.41 later in training). Below
+  ``dependence_threshold`` (default 1e-3) the depth is called image-ignored.
 
-Every check runs on every scale the recipe predicts (a dict ``{scale: depth}``), the coarsest
-first to break: the event names the scale.
+The checks run on the full-resolution depth; with ``scales="all"`` (``collapse_scales``) on
+every scale the recipe predicts (a dict ``{scale: depth}``), the coarsest first: the event names
+the scale.
 
 A collapse is reported once, at the step it starts (a ``WARNING`` log line and the progress bar's
 ``collapse`` field), and again only after the depth has recovered and collapsed anew. Every
@@ -203,6 +203,11 @@ class CollapseMonitor:
         split_fraction: more than this fraction at the caps together (and no cap above
             `cap_fraction`) is "split"; 1 turns the check off.
         dependence_threshold: an `image_dependence` below this is "image ignored"; 0 turns it off.
+        scales: ``"finest"`` (the default: the full-resolution depth, the one a model delivers) or
+            ``"all"`` (every scale given to :meth:`update`, the coarsest first). A coarse head can
+            lose its image dependence and recover: AF-SfMLearner's coarsest head on the sinus clip
+            fell to 0.0006 at step 39 of a run that learned, so coarse-scale events are early
+            warnings, not collapses of the delivered map.
     """
 
     def __init__(
@@ -214,6 +219,7 @@ class CollapseMonitor:
         cap_fraction: float = 0.95,
         split_fraction: float = 0.25,
         dependence_threshold: float = 1e-3,
+        scales: str = "finest",
     ) -> None:
         if not spread_threshold >= 0:
             raise ValueError(f"spread_threshold: expected >= 0, got {spread_threshold!r}")
@@ -226,6 +232,9 @@ class CollapseMonitor:
         self.min_depth, self.max_depth = min_depth, max_depth
         self.spread_threshold, self.cap_fraction = spread_threshold, cap_fraction
         self.split_fraction, self.dependence_threshold = split_fraction, dependence_threshold
+        if scales not in ("finest", "all"):
+            raise ValueError(f"scales: expected 'finest' or 'all', got {scales!r}")
+        self.scales = scales
         self.events: list[CollapseEvent] = []
         self.collapsed = False
         self.last: dict[str, float] = {}
@@ -243,6 +252,7 @@ class CollapseMonitor:
             cap_fraction=config.collapse_cap_fraction,
             split_fraction=config.collapse_split_fraction,
             dependence_threshold=config.collapse_dependence,
+            scales=config.collapse_scales,
         )
 
     def watch(self, step: int, depth: Any, mask: Any = None) -> CollapseEvent | None:
@@ -285,6 +295,8 @@ class CollapseMonitor:
         """Measure a batch's depth at `step`: one `(B, 1, H, W)` map, or ``{scale: map}`` (every scale
         is checked, scale 0 is logged); the new `CollapseEvent` when a collapse starts, else None."""
         scales = depth if isinstance(depth, dict) else {0: depth}
+        if self.scales == "finest":
+            scales = {min(scales): scales[min(scales)]}
         found: tuple[int, str, dict[str, float]] | None = None
         for scale in sorted(scales, reverse=True):  # the coarsest scale breaks first
             measured = self.measure(scales[scale], mask)

@@ -61,6 +61,8 @@ class TrainerConfig:
             within 1 % of the recipe's ``max_depth`` (or ``min_depth``).
         collapse_split_fraction: ... split when more than this fraction lies at the caps together (1: off).
         collapse_dependence: ... image-ignored when the batch's `image_dependence` falls below this (0: off).
+        collapse_scales: ``"finest"`` (check the full-resolution depth) or ``"all"`` (every output
+            scale, the coarsest first: earlier warnings, some of which a learning run recovers from).
         on_collapse: what training does when the detector fires (`selfsup_depth.engine.rollback`):
             ``"warn"`` (log it), ``"stop"`` (checkpoint and stop) or ``"rollback"`` (restore the state
             before the collapse and turn the gradient monitor's leading term down; one process only).
@@ -101,6 +103,7 @@ class TrainerConfig:
     collapse_cap_fraction: float = 0.95
     collapse_split_fraction: float = 0.25
     collapse_dependence: float = 1e-3
+    collapse_scales: str = "finest"
     on_collapse: str = "warn"
     rollback_every: int = 10
     rollback_factor: float = 0.1
@@ -119,6 +122,8 @@ class TrainerConfig:
                 raise ValueError(f"{name}: expected a positive int or None, got {value!r}")
         if self.log_every < 1:
             raise ValueError(f"log_every: expected >= 1, got {self.log_every!r}")
+        if self.collapse_scales not in ("finest", "all"):
+            raise ValueError(f"collapse_scales: expected 'finest' or 'all', got {self.collapse_scales!r}")
         if self.on_collapse not in ("warn", "stop", "rollback"):
             raise ValueError(f"on_collapse: expected one of ('warn', 'stop', 'rollback'), got {self.on_collapse!r}")
         if self.rollback_every < 1 or self.max_rollbacks < 0 or not 0 < self.rollback_factor < 1:
