@@ -125,19 +125,20 @@ def synthetic_batch(batch_size=2):
     return torch.utils.data.default_collate([samples[i] for i in range(batch_size)])
 
 
-def test_the_eq2_gradient_reaches_only_the_masked_target_branch():
+def eq2_on_a_synthetic_batch(da_scales: str):
+    """A two-scale DA-only M-DASS recipe, its outputs on `synthetic_batch` and its Eq. 2 term."""
     torch.manual_seed(0)
-    recipe = create_recipe(
-        "mdass",
-        overrides={
-            "height": 64, "width": 64, "scales": (0, 1), "use_semantic": False, "encoder_weights": "none",
-            "da_scales": "all",  # the default, stated: every scale's masked depth gets Eq. 2's gradient
-        },
-    )  # fmt: skip
+    overrides = {"height": 64, "width": 64, "scales": (0, 1), "use_semantic": False, "encoder_weights": "none"}
+    recipe = create_recipe("mdass", overrides={**overrides, "da_scales": da_scales})
     recipe.train_phase("main")
     batch = synthetic_batch()
     outputs = recipe(batch, "main")
-    eq2 = recipe.addon("mask_augmentation").loss_terms(recipe, batch, outputs)["mask_depth"]
+    return recipe, outputs, recipe.addon("mask_augmentation").loss_terms(recipe, batch, outputs)["mask_depth"]
+
+
+def test_the_eq2_gradient_reaches_only_the_masked_target_branch():
+    # the default, stated: every scale's masked depth gets Eq. 2's gradient
+    recipe, outputs, eq2 = eq2_on_a_synthetic_batch("all")
     assert eq2 > 0
     # The sources' depths are predicted without a graph; the pose and the unmasked depth get nothing.
     assert all(not d.requires_grad for scales in outputs["source_depth"].values() for d in scales.values())
@@ -176,17 +177,6 @@ def test_the_paper_s_pseudo_label_differs_from_the_unmasked_variant():
 
 
 def test_eq2_with_da_scales_finest_reaches_only_the_full_resolution_depth():
-    torch.manual_seed(0)
-    recipe = create_recipe(
-        "mdass",
-        overrides={
-            "height": 64, "width": 64, "scales": (0, 1), "use_semantic": False, "encoder_weights": "none",
-            "da_scales": "finest",
-        },
-    )  # fmt: skip
-    recipe.train_phase("main")
-    batch = synthetic_batch()
-    outputs = recipe(batch, "main")
-    eq2 = recipe.addon("mask_augmentation").loss_terms(recipe, batch, outputs)["mask_depth"]
+    _, outputs, eq2 = eq2_on_a_synthetic_batch("finest")
     fine, coarse = torch.autograd.grad(eq2, [outputs["masked_depth"][0], outputs["masked_depth"][1]], allow_unused=True)
     assert fine is not None and fine.abs().sum() > 0 and coarse is None

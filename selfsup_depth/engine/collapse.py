@@ -121,8 +121,8 @@ def rim_ratio(depth: torch.Tensor, mask: torch.Tensor | None = None, width: floa
     """Median depth of the mask's outer ring over the median of the interior (batch median).
 
     The ring is the pixels of the mask within `width` x the image's smaller side of its edge (of
-    the image's edge with no mask). About 1-2 for a healthy lumen; AF-SfMLearner's split failure
-    puts the rim far and the interior near, a large ratio.
+    the image's edge with no mask). Learning runs on the sinus clip measured 1.2-1.6; a rim gone
+    far over a near interior (AF-SfMLearner's split failure) raises it (2.9 in a run that split).
     """
     keep = _check_depth(depth, mask).float()
     radius = max(1, round(width * min(depth.shape[-2:])))

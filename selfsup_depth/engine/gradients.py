@@ -40,7 +40,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -161,7 +161,11 @@ class LossGradientMonitor:
         return {key: torch.tensor(value) for key, value in stats.items()}
 
     @staticmethod
-    def leading_term(stats: Mapping[str, float]) -> str | None:
-        """The term with the largest ``grad_logit`` (what reaches the network), or None."""
-        norms = {k.split("/", 1)[1]: v for k, v in stats.items() if k.startswith("grad_logit/")}
+    def leading_term(stats: Mapping[str, float], exclude: Sequence[str | None] = ()) -> str | None:
+        """The term with the largest ``grad_logit`` (what reaches the network), leaving out `exclude`; or None."""
+        norms = {
+            k.split("/", 1)[1]: v
+            for k, v in stats.items()
+            if k.startswith("grad_logit/") and k.split("/", 1)[1] not in exclude
+        }
         return max(norms, key=lambda k: norms[k]) if norms else None

@@ -24,11 +24,9 @@ import logging
 from collections import deque
 from typing import Any
 
-__all__ = ["ON_COLLAPSE", "CollapseResponse", "term_scales_of"]
+__all__ = ["CollapseResponse", "term_scales_of"]
 
 logger = logging.getLogger(__name__)
-
-ON_COLLAPSE = ("warn", "stop", "rollback")
 
 
 def term_scales_of(actions: list[dict[str, Any]]) -> dict[str, float]:
@@ -95,15 +93,9 @@ class CollapseResponse:
     def named_term(self) -> str | None:
         """The term to turn down: the largest logit gradient at the last measurement, the first term excepted."""
         t = self.trainer
-        stats = t.grad_monitor.last
         weights_of = getattr(t.recipe, "total_weights", None)
         first = next(iter(weights_of("main")), None) if weights_of is not None else None
-        norms = {
-            key.split("/", 1)[1]: value
-            for key, value in stats.items()
-            if key.startswith("grad_logit/") and key.split("/", 1)[1] != first
-        }
-        return max(norms, key=lambda k: norms[k]) if norms else None
+        return t.grad_monitor.leading_term(t.grad_monitor.last, exclude=(first,))
 
     def after_step(self, step: int, event: Any) -> None:
         """Called after every step with the detector's new event (or None) at global step `step`."""

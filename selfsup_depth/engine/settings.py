@@ -17,6 +17,8 @@ values of the metrics are logged to ``val.csv``. `selfsup_depth.evaluation.evalu
 
 _AMP_CHOICES = ("auto", "fp16", "bf16", "off")
 _NAN_CHOICES = ("skip", "stop")
+_ON_COLLAPSE_CHOICES = ("warn", "stop", "rollback")
+_COLLAPSE_SCALES = ("finest", "all")
 
 
 @dataclasses.dataclass
@@ -122,10 +124,10 @@ class TrainerConfig:
                 raise ValueError(f"{name}: expected a positive int or None, got {value!r}")
         if self.log_every < 1:
             raise ValueError(f"log_every: expected >= 1, got {self.log_every!r}")
-        if self.collapse_scales not in ("finest", "all"):
-            raise ValueError(f"collapse_scales: expected 'finest' or 'all', got {self.collapse_scales!r}")
-        if self.on_collapse not in ("warn", "stop", "rollback"):
-            raise ValueError(f"on_collapse: expected one of ('warn', 'stop', 'rollback'), got {self.on_collapse!r}")
+        if self.collapse_scales not in _COLLAPSE_SCALES:
+            raise ValueError(f"collapse_scales: expected one of {_COLLAPSE_SCALES}, got {self.collapse_scales!r}")
+        if self.on_collapse not in _ON_COLLAPSE_CHOICES:
+            raise ValueError(f"on_collapse: expected one of {_ON_COLLAPSE_CHOICES}, got {self.on_collapse!r}")
         if self.rollback_every < 1 or self.max_rollbacks < 0 or not 0 < self.rollback_factor < 1:
             raise ValueError(
                 "rollback_every, max_rollbacks, rollback_factor: expected >= 1, >= 0 and a factor in (0, 1), got "
